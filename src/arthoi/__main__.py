@@ -1,0 +1,3 @@
+from arthoi.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,70 @@
+"""``arthoi bench generate``: time the procedural generator and check its output per category.
+
+Prints, per scene: generation time (after the body model's one-time cache build), the
+MediaPipe Pose detection rate on the rendered video, and the ground-truth quality figures.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from arthoi.config import GenerateConfig
+from arthoi.priors.procedural.prompt import CATEGORIES
+
+PROMPTS = {
+    "cabinet": "Open the cabinet.",
+    "drawer": "Pull open the drawer.",
+    "fridge": "Open the fridge, find what you need.",
+    "microwave": "Open the microwave.",
+    "laptop": "Close the laptop screen gently.",
+    "washing_machine": "Open the washing machine door.",
+    "box": "Push the box away.",
+}
+
+
+def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=None,
+                       categories=None) -> int:
+    from arthoi.perception.pose import pose_detection_rate
+    from arthoi.priors.procedural.generator import _body_model, generate_scene
+    from arthoi.scene.video import read_video
+    from arthoi.validate import check_ground_truth
+
+    t0 = time.perf_counter()
+    _body_model("anny")  # one-time cache build, excluded from the per-scene timings
+    print(f"body model ready in {time.perf_counter() - t0:.1f} s (one-time cache build)")
+    rows = []
+    cfg = GenerateConfig(frames=frames, size=size)
+    header = (f"{'category':16s} {'seed':>4s} {'time s':>7s} {'pose det %':>10s} "
+              f"{'part-mask %':>11s} {'hand-handle cm':>14s} {'penetr. cm':>10s} {'ok':>3s}")
+    print(header)
+    print("-" * len(header))
+    with tempfile.TemporaryDirectory() as tmp:
+        for cat in categories or CATEGORIES:
+            for seed in seeds:
+                out = Path(tmp) / f"{cat}_{seed}"
+                t = time.perf_counter()
+                res = generate_scene(PROMPTS[cat], out, seed=seed, config=cfg)
+                dt = time.perf_counter() - t
+                rate, _ = pose_detection_rate(read_video(out / "video.mp4"))
+                gt = check_ground_truth(out)
+                row = {"category": cat, "seed": seed, "seconds": dt, "pose_detection": rate,
+                       **gt, "timings": res.timings}
+                rows.append(row)
+                print(f"{cat:16s} {seed:4d} {dt:7.1f} {100 * rate:10.1f} "
+                      f"{100 * gt['part_mask_inside']:11.1f} "
+                      f"{100 * gt['max_hand_handle_distance_m']:14.2f} "
+                      f"{100 * gt['max_penetration_m']:10.2f} {'yes' if gt['ok'] else 'no':>3s}",
+                      flush=True)
+    secs = np.array([r["seconds"] for r in rows])
+    det = np.array([r["pose_detection"] for r in rows])
+    print(f"summary: {len(rows)} scenes, time median {np.median(secs):.1f} s max {secs.max():.1f} s;"
+          f" pose detection min {100 * det.min():.1f} %")
+    if json_path:
+        Path(json_path).write_text(json.dumps(rows, indent=2, default=float))
+    return 0

@@ -1,0 +1,118 @@
+"""The ``arthoi`` command line. It only parses arguments and wires stages together; every
+error of the project's own types becomes one line on stderr and exit status 2 (``--debug``
+shows the traceback)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from arthoi.errors import ArthoiError
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from arthoi.priors.procedural.generator import generate_scene
+    from arthoi.config import GenerateConfig
+
+    cfg = GenerateConfig(frames=args.frames, size=args.size, fps=args.fps, strict=args.strict)
+    t0 = time.perf_counter()
+    result = generate_scene(args.prompt, Path(args.out), category=args.category, seed=args.seed,
+                            config=cfg)
+    print(f"scene written to {result.root} ({result.category}, {result.action}, "
+          f"{cfg.frames} frames {cfg.size}x{cfg.size}, {time.perf_counter() - t0:.1f} s)")
+    _print_quality(result.quality)
+    return 0
+
+
+def _print_quality(q: dict) -> None:
+    line = (f"  hand-handle distance on contact frames <= {q['max_hand_handle_distance_m'] * 100:.1f}"
+            f" cm, deepest body vertex inside the object {q['max_penetration_m'] * 100:.1f} cm")
+    if not q["ok"]:
+        print("arthoi: warning: motion misses the generator's tolerances "
+              f"({q['contact_tolerance_m'] * 100:.0f} cm, {q['penetration_tolerance_m'] * 100:.0f} cm);"
+              " see gt/meta.json", file=sys.stderr)
+    print(line)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from arthoi.priors.procedural.generator import generate_scene
+    from arthoi.config import GenerateConfig
+
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    result = generate_scene("Open the fridge, find what you need.", out / "scene", seed=args.seed,
+                            config=GenerateConfig())
+    print(f"demo scene written to {result.root} in {time.perf_counter() - t0:.1f} s")
+    _print_quality(result.quality)
+    print(f"  video: {result.root / 'video.mp4'}")
+    print(f"  contact sheet: {result.root / 'contact_sheet.png'}")
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "generate":
+        from arthoi.bench.generate import run_generate_bench
+
+        return run_generate_bench(frames=args.frames, size=args.size, seeds=args.seeds,
+                                  json_path=args.json, categories=args.categories)
+    if args.what == "raster":
+        from arthoi.bench.raster import run_raster_bench
+
+        return run_raster_bench(json_path=args.json)
+    raise ArthoiError(f"unknown benchmark {args.what!r}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from arthoi.priors.procedural.prompt import CATEGORIES
+
+    p = argparse.ArgumentParser(prog="arthoi", description=__doc__.splitlines()[0])
+    p.add_argument("--debug", action="store_true", help="show tracebacks for errors")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    g = sub.add_parser("generate", help="make a procedural scene with exact ground truth")
+    g.add_argument("--prompt", required=True, help='e.g. "Open the fridge."')
+    g.add_argument("--category", choices=CATEGORIES, help="override the object named in the prompt")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--frames", type=int, default=48, help="32-96")
+    g.add_argument("--size", type=int, default=256, help="image side in pixels, 256-512")
+    g.add_argument("--fps", type=int, default=24, help="24-30")
+    g.add_argument("--out", required=True, help="scene folder to write")
+    g.add_argument("--strict", action="store_true",
+                   help="fail rather than write a scene that misses the motion tolerances")
+    g.set_defaults(func=_cmd_generate)
+
+    d = sub.add_parser("demo", help="the end-to-end demo, offline, on the procedural prior")
+    d.add_argument("--out", default="arthoi-demo")
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=_cmd_demo)
+
+    b = sub.add_parser("bench", help="benchmarks that print figures")
+    b.add_argument("what", choices=["generate", "raster"])
+    b.add_argument("--json", help="also write the results to this JSON file")
+    b.add_argument("--frames", type=int, default=48)
+    b.add_argument("--size", type=int, default=256)
+    b.add_argument("--seeds", type=int, nargs="+", default=[0])
+    b.add_argument("--categories", nargs="+", choices=CATEGORIES)
+    b.set_defaults(func=_cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ArthoiError as exc:
+        if args.debug:
+            raise
+        print(f"arthoi: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("arthoi: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Observations from the video (tracks, masks, human pose). MediaPipe loads lazily."""

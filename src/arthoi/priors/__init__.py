@@ -1,0 +1,1 @@
+"""Video priors: sources of the interaction video (procedural generator; later VDM backends)."""

@@ -1,0 +1,429 @@
+"""The scripted interaction: joint-state timeline, where the person stands, and the body motion
+solved by inverse kinematics through the body model's differentiable forward.
+
+Frames: world, z up. The person faces the object (Anny faces -y at zero yaw). The hand driving
+the part is attached to the handle during contact: its palm point follows the grasp point as the
+part moves, while the feet stay planted and no body vertex enters the object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import roma
+import torch
+
+from arthoi.body.base import BodyModel, BodyParams
+from arthoi.priors.procedural.assets import ProceduralObject
+from arthoi.priors.procedural.primitives import TorchSDF
+
+
+def min_jerk(tau: np.ndarray) -> np.ndarray:
+    """Minimum-jerk profile on [0, 1] (zero velocity and acceleration at both ends)."""
+    tau = np.clip(tau, 0.0, 1.0)
+    return 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
+
+
+@dataclass
+class Timeline:
+    """Per-frame script. states [T] joint state; contact [T] bool (hand on the handle);
+    t_grasp / t_release: first and last contact frames; release: whether the hand lets go."""
+
+    states: np.ndarray
+    contact: np.ndarray
+    t_reach: int
+    t_grasp: int
+    t_release: int
+    release: bool
+
+
+def plan_timeline(obj: ProceduralObject, action: str, frames: int,
+                  rng: np.random.Generator) -> Timeline:
+    lo, hi = obj.limits
+    start, end = (lo, hi) if action in ("open", "push", "pull") else (hi, lo)
+    t_reach = int(round(frames * rng.uniform(0.04, 0.1)))
+    t_grasp = int(round(frames * rng.uniform(0.26, 0.32)))
+    release = bool(rng.random() < 0.5)
+    t_release = int(round(frames * rng.uniform(0.74, 0.8))) if release else frames - 1
+    t_end_motion = t_release if release else int(round(frames * rng.uniform(0.8, 0.92)))
+    t = np.arange(frames)
+    tau = (t - t_grasp) / max(t_end_motion - t_grasp, 1)
+    states = start + (end - start) * min_jerk(tau)
+    contact = (t >= t_grasp) & (t <= t_release)
+    return Timeline(states, contact, t_reach, t_grasp, t_release, release)
+
+
+# --- the body's joints that the solver moves ------------------------------------------------
+
+_FULL = ["spine05", "spine04", "spine03", "spine02", "spine01", "neck01",
+         "clavicle.L", "shoulder01.L", "upperarm01.L", "wrist.L",
+         "clavicle.R", "shoulder01.R", "upperarm01.R", "wrist.R",
+         "upperleg01.L", "foot.L", "upperleg01.R", "foot.R"]
+_REG = {"spine05": 2.0, "spine04": 1.0, "spine03": 1.0, "spine02": 1.0, "spine01": 1.0,
+        "neck01": 3.0, "clavicle.L": 8.0, "clavicle.R": 8.0, "shoulder01.L": 8.0,
+        "shoulder01.R": 8.0, "upperarm01.L": 0.3, "upperarm01.R": 0.3, "wrist.L": 1.0,
+        "wrist.R": 1.0, "upperleg01.L": 1.0, "upperleg01.R": 1.0, "foot.L": 1.0, "foot.R": 1.0}
+
+
+@dataclass
+class BodyRig:
+    """Model-specific geometry the solver needs, measured once on the rest pose."""
+
+    hinge: dict[str, tuple[np.ndarray, float, float]]  # joint -> (axis, lo, hi), 1-DoF joints
+    twist: dict[str, np.ndarray]  # joint -> forearm axis
+    palm_ids: dict[str, np.ndarray]  # side -> vertex ids on the palm skin
+    sole_ids: np.ndarray  # vertices on the soles
+    collide_ids: np.ndarray  # vertex subset used for collision
+    hand_ids: dict[str, np.ndarray]
+    relaxed: dict[str, np.ndarray]  # joint -> axis-angle of the relaxed standing pose
+    floor_height: float  # root height that puts the soles on the floor
+    shoulder_offset: dict[str, np.ndarray]  # side -> shoulder position relative to the root
+    finger_curl: dict[str, list[tuple[str, np.ndarray]]]  # side -> (joint, flexion axis)
+
+
+def build_rig(body: BodyModel, shape: torch.Tensor) -> BodyRig:
+    p = body.zero_params(1)
+    p.shape = shape
+    out = body.forward(p)
+    V = out.vertices[0].detach().numpy().astype(np.float64)
+    J = out.joints[0].detach().numpy().astype(np.float64)
+    idx = body.joint_index
+    fwd, back = np.array([0.0, -1.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    hinge, twist, palm, hands, curl, shoulder = {}, {}, {}, {}, {}, {}
+    relaxed = {}
+    for side, s, sgn in (("left", "L", 1.0), ("right", "R", -1.0)):
+        e, w = J[idx(f"lowerarm01.{s}")], J[idx(f"wrist.{s}")]
+        arm = (w - e) / np.linalg.norm(w - e)
+        a = np.cross(arm, fwd)
+        hinge[f"lowerarm01.{s}"] = (a / np.linalg.norm(a), 0.0, 2.4)
+        twist[f"lowerarm02.{s}"] = arm
+        k, hip = J[idx(f"lowerleg01.{s}")], J[idx(f"upperleg01.{s}")]
+        leg = (J[idx(f"foot.{s}")] - k) / np.linalg.norm(J[idx(f"foot.{s}")] - k)
+        a = np.cross(leg, back)
+        hinge[f"lowerleg01.{s}"] = (a / np.linalg.norm(a), 0.0, 2.2)
+        # Palm frame: fingers f, across the knuckles s, palm normal (out of the palm skin) n.
+        k3, k2, k5 = J[idx(f"finger3-1.{s}")], J[idx(f"finger2-1.{s}")], J[idx(f"finger5-1.{s}")]
+        f = (k3 - w) / np.linalg.norm(k3 - w)
+        n = np.cross(f, k2 - k5)
+        n = sgn * n / np.linalg.norm(n)  # the fingers curl towards the palm side
+        hv = body.hand_vertex_ids(side)
+        hands[side] = hv
+        c = w + 0.6 * (k3 - w)
+        rel = V[hv] - c
+        lateral = np.linalg.norm(rel - (rel @ n)[:, None] * n, axis=1)
+        cand = hv[lateral < 0.025]
+        depth = (V[cand] - c) @ n
+        palm[side] = cand[np.argsort(-depth)[:12]]
+        chains = []
+        for fi in range(1, 6):
+            for seg in range(1, 4):
+                jn = f"finger{fi}-{seg}.{s}"
+                nxt = f"finger{fi}-{seg + 1}.{s}" if seg < 3 else None
+                d = (J[idx(nxt)] - J[idx(jn)]) if nxt else (J[idx(jn)] - J[idx(f"finger{fi}-{seg - 1}.{s}")])
+                d /= np.linalg.norm(d)
+                ax = np.cross(d, n)
+                chains.append((jn, ax / np.linalg.norm(ax)))
+        curl[side] = chains
+        # Relaxed arms: from Anny's A-pose, bring each upper arm down beside the body.
+        up = J[idx(f"upperarm01.{s}")]
+        arm_dir = (e - up) / np.linalg.norm(e - up)
+        target = np.array([sgn * 0.15, 0.0, -1.0])
+        target /= np.linalg.norm(target)
+        rot_axis = np.cross(arm_dir, target)
+        ang = np.arcsin(np.clip(np.linalg.norm(rot_axis), 0, 1))
+        relaxed[f"upperarm01.{s}"] = rot_axis / np.linalg.norm(rot_axis) * ang
+        shoulder[side] = up - J[0]
+    soles = []
+    for side in ("left", "right"):
+        fv = body.foot_vertex_ids(side)
+        soles.append(fv[V[fv, 2] < V[:, 2].min() + 0.012])
+    rng = np.random.default_rng(0)
+    all_ids = np.arange(body.num_vertices)
+    collide = np.unique(np.concatenate([
+        rng.choice(all_ids, size=min(2500, len(all_ids)), replace=False),
+        rng.choice(hands["left"], size=min(300, len(hands["left"])), replace=False),
+        rng.choice(hands["right"], size=min(300, len(hands["right"])), replace=False)]))
+    return BodyRig(hinge, twist, palm, np.concatenate(soles), collide, hands, relaxed,
+                   float(-V[:, 2].min() - J[0, 2]), shoulder, curl)
+
+
+@dataclass
+class Placement:
+    position: np.ndarray  # [2] root xy
+    yaw: float  # rotation about z; 0 faces -y
+
+
+def _yaw_matrix(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def choose_placement(obj: ProceduralObject, targets: dict[str, np.ndarray], rig: BodyRig,
+                     states: np.ndarray, rng: np.random.Generator, reach: float) -> Placement:
+    """Grid-search where to stand so every hand target is within comfortable reach while the
+    body stays clear of the object at every state."""
+    from arthoi.priors.procedural.primitives import sdf_numpy
+
+    pts = np.concatenate(list(targets.values()))
+    centre = pts[:, :2].mean(0)
+    xs = np.arange(-1.3, 1.3001, 0.04)
+    ys = np.arange(0.15, 1.6001, 0.04)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    cand = np.stack([X.ravel(), Y.ravel()], 1)
+    # Clearance of a body-sized column (probes around the root) from the object at every state.
+    probes = []
+    for z in (0.1, 0.5, 0.9, 1.3):
+        for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+            probes.append([0.2 * np.cos(a), 0.2 * np.sin(a), z])
+    probes = np.array(probes)
+    step = max(len(states) // 8, 1)
+    clear = np.full(len(cand), np.inf)
+    prims = obj.primitives + obj.support
+    for s in states[::step].tolist() + [states[-1]]:
+        P = obj.part_pose(s)
+        q = cand[:, None, :] + probes[None, :, :2]
+        q3 = np.concatenate([q, np.broadcast_to(probes[None, :, 2:], q.shape[:2] + (1,))], -1)
+        clear = np.minimum(clear, sdf_numpy(prims, q3, P).min(1))
+    cost = np.where(clear > 0.04, 0.0, 1e3 + 1e3 * (0.04 - clear))
+    for side, tp in targets.items():
+        d = centre - cand
+        yaw = np.arctan2(d[:, 0], -d[:, 1])  # R_z(yaw) @ (0, -1) points along d
+        c, s = np.cos(yaw), np.sin(yaw)
+        off = rig.shoulder_offset[side]
+        sh = np.stack([cand[:, 0] + c * off[0] - s * off[1], cand[:, 1] + s * off[0] + c * off[1]],
+                      1)
+        sh_z = rig.floor_height + off[2]
+        dist = np.sqrt(((tp[None, :, :2] - sh[:, None]) ** 2).sum(-1)
+                       + (tp[None, :, 2] - sh_z) ** 2)
+        cost += (np.clip(dist - reach, 0, None) ** 2).sum(1) * 50
+        cost += (np.clip(0.3 - dist, 0, None) ** 2).sum(1) * 50
+        horiz = np.sqrt(((tp[None, :, :2] - cand[:, None]) ** 2).sum(-1))
+        cost += (np.clip(0.3 - horiz, 0, None) ** 2).sum(1) * 20
+    cost += 0.05 * rng.random(len(cand))  # break ties differently per seed
+    best = int(np.argmin(cost))
+    d = centre - cand[best]
+    return Placement(cand[best], float(np.arctan2(d[0], -d[1])))
+
+
+@dataclass
+class SolveResult:
+    params: BodyParams
+    palm_error: np.ndarray  # [T] distance (m) from the palm point to its target, contact frames
+    min_sdf: np.ndarray  # [T] smallest signed distance of the collision vertices
+
+
+def _hand_targets(obj, tl: Timeline, rest_palm: dict[str, np.ndarray]):
+    """Per-frame palm targets [T, 3], palm normals [T, 3], bar axes [T, 3] and weights [T]."""
+    T = len(tl.states)
+    out = {}
+    for g in obj.grasps:
+        P = np.stack([obj.part_pose(s) for s in tl.states])
+        pt = (P[:, :3, :3] @ g.point) + P[:, :3, 3]
+        nrm = P[:, :3, :3] @ g.normal
+        bar = P[:, :3, :3] @ g.bar_axis
+        pos = np.zeros((T, 3))
+        w = np.zeros(T)
+        orient_w = np.zeros(T)
+        h0 = rest_palm[g.side]
+        for t in range(T):
+            if tl.contact[t]:
+                pos[t], w[t], orient_w[t] = pt[t], 1.0, 1.0
+            elif tl.t_reach <= t < tl.t_grasp:
+                tau = (t - tl.t_reach) / max(tl.t_grasp - tl.t_reach, 1)
+                m = min_jerk(np.array(tau))
+                bulge = 0.08 * np.sin(np.pi * tau) * (1 - tau) ** 0.3
+                pos[t] = h0 + (pt[tl.t_grasp] - h0) * m + nrm[tl.t_grasp] * bulge
+                w[t] = 0.6
+                orient_w[t] = float(m) * 0.8
+            elif t > tl.t_release:
+                tau = (t - tl.t_release) / max(T - 1 - tl.t_release, 1)
+                m = min_jerk(np.array(min(tau * 1.4, 1.0)))
+                pos[t] = pt[tl.t_release] + (h0 - pt[tl.t_release]) * m + nrm[tl.t_release] * (
+                    0.08 * np.sin(np.pi * min(tau * 1.4, 1.0)))
+                w[t] = 0.4
+                orient_w[t] = float(1 - m) * 0.8
+        out[g.side] = (pos, nrm, bar, w, orient_w)
+    return out
+
+
+class MotionSolver:
+    """Whole-clip inverse kinematics by gradient descent through the body model."""
+
+    def __init__(self, body: BodyModel, rig: BodyRig, obj: ProceduralObject, shape: torch.Tensor):
+        self.body, self.rig, self.obj, self.shape = body, rig, obj, shape
+        self.names = body.joint_names
+        self.sdf = TorchSDF(obj.primitives + obj.support)
+        self.w_orient, self.w_bar, self.w_prior = 0.5, 0.3, 0.2
+        self.lr = 0.03
+        self.w_hand = 3000.0
+        self.debug = {}
+
+    def _assemble(self, v: dict[str, torch.Tensor], T: int, curl: torch.Tensor) -> BodyParams:
+        body = self.body
+        J = len(self.names)
+        pose = torch.zeros(T, J - 1, 3)
+        cols = []
+        for name in _FULL:
+            cols.append((self.names.index(name) - 1, v[name]))
+        for name, (axis, lo, hi) in self.rig.hinge.items():
+            ang = lo + (hi - lo) * torch.sigmoid(v[name])
+            cols.append((self.names.index(name) - 1, ang[:, None] * torch.tensor(axis, dtype=torch.float32)))
+        for name, axis in self.rig.twist.items():
+            cols.append((self.names.index(name) - 1, v[name][:, None] * torch.tensor(axis, dtype=torch.float32)))
+        for side, chain in self.rig.finger_curl.items():
+            for jn, axis in chain:
+                amount = 0.35 if jn.startswith("finger1") else 0.55
+                cols.append((self.names.index(jn) - 1,
+                             (curl[side] * amount)[:, None] * torch.tensor(axis, dtype=torch.float32)))
+        index = torch.tensor([c[0] for c in cols])
+        values = torch.stack([c[1] for c in cols], dim=1)
+        pose = pose.index_copy(1, index, values)
+        return BodyParams(v["root_rot"], v["root_t"], pose, self.shape)
+
+    def solve(self, tl: Timeline, placement: Placement, iters: int = 220) -> SolveResult:
+        T = len(tl.states)
+        rig = self.rig
+        yaw = placement.yaw
+        root_rot0 = torch.tensor([0.0, 0.0, yaw], dtype=torch.float32)
+        root_t0 = torch.tensor([placement.position[0], placement.position[1], rig.floor_height],
+                               dtype=torch.float32)
+        v: dict[str, torch.Tensor] = {
+            "root_rot": root_rot0.repeat(T, 1).clone(), "root_t": root_t0.repeat(T, 1).clone()}
+        Ryaw = _yaw_matrix(yaw)
+        for name in _FULL:
+            init = rig.relaxed.get(name, np.zeros(3))
+            v[name] = torch.tensor(Ryaw @ init * 0, dtype=torch.float32).repeat(T, 1).clone()
+            if name in rig.relaxed:
+                v[name] = torch.tensor(init, dtype=torch.float32).repeat(T, 1).clone()
+        for name in rig.hinge:
+            v[name] = torch.full((T,), -3.0)
+        for name in rig.twist:
+            v[name] = torch.zeros(T)
+        for k in v:
+            v[k].requires_grad_(True)
+        curl_np = {}
+        for side in ("left", "right"):
+            c = np.zeros(T)
+            active = any(g.side == side for g in self.obj.grasps)
+            if active:
+                ramp = np.clip((np.arange(T) - (tl.t_grasp - 3)) / 3.0, 0, 1)
+                if tl.release:
+                    ramp = np.minimum(ramp, np.clip((tl.t_release + 3 - np.arange(T)) / 3.0, 0, 1))
+                c = ramp
+            curl_np[side] = c
+        curl = {k: torch.tensor(c, dtype=torch.float32) for k, c in curl_np.items()}
+
+        ids = torch.tensor(np.concatenate([rig.collide_ids, rig.sole_ids, rig.palm_ids["left"],
+                                           rig.palm_ids["right"]]))
+        n_col, n_sole = len(rig.collide_ids), len(rig.sole_ids)
+        n_palm = len(rig.palm_ids["left"])
+
+        # Rest palm positions (relaxed pose, at the placement) and the planted soles.
+        with torch.no_grad():
+            p0 = self._assemble({k: x[:1] for k, x in v.items()}, 1,
+                                {k: c[:1] * 0 for k, c in curl.items()})
+            out0 = self.body.forward(p0, vertex_ids=ids)
+            verts0 = out0.vertices[0].numpy()
+        sole0 = torch.tensor(verts0[n_col:n_col + n_sole])
+        sole0[:, 2] = torch.clamp(sole0[:, 2], min=0.0)
+        rest_palm = {"left": verts0[n_col + n_sole:n_col + n_sole + n_palm].mean(0),
+                     "right": verts0[n_col + n_sole + n_palm:].mean(0)}
+        targets = _hand_targets(self.obj, tl, rest_palm)
+        tgt = {s: tuple(torch.tensor(a, dtype=torch.float32) for a in vals)
+               for s, vals in targets.items()}
+        part_poses = torch.tensor(np.stack([self.obj.part_pose(s) for s in tl.states]),
+                                  dtype=torch.float32)
+        reg_w = {name: _REG[name] for name in _FULL}
+        active_sides = {g.side for g in self.obj.grasps}
+        idle = [k for k in v if k.endswith((".L", ".R")) and k[-1] not in
+                {s[0].upper() for s in active_sides} and not k.startswith(("upperleg", "foot",
+                                                                             "lowerleg"))]
+        for k in idle:  # the free arm hangs relaxed: not optimised
+            v[k] = v[k].detach()
+        opt = torch.optim.Adam([x for k, x in v.items() if k not in idle], lr=self.lr)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iters, eta_min=self.lr * 0.1)
+        state = {"refresh": True, "active": None}
+        idx = self.names.index
+        def closure():
+            opt.zero_grad()
+            params = self._assemble(v, T, curl)
+            out = self.body.forward(params, vertex_ids=ids)
+            verts = out.vertices
+            loss = 0.0
+            # Hands: palm point to target; palm normal against the handle; fingers across the bar.
+            for side in active_sides:
+                pos, nrm, bar, w, ow = tgt[side]
+                sl = slice(n_col + n_sole, n_col + n_sole + n_palm) if side == "left" else slice(
+                    n_col + n_sole + n_palm, None)
+                palm = verts[:, sl].mean(1)
+                s = side[0].upper()
+                Jt = out.joints
+                wr, k3 = Jt[:, idx(f"wrist.{s}")], Jt[:, idx(f"finger3-1.{s}")]
+                k2, k5 = Jt[:, idx(f"finger2-1.{s}")], Jt[:, idx(f"finger5-1.{s}")]
+                f = torch.nn.functional.normalize(k3 - wr, dim=-1)
+                n = torch.nn.functional.normalize(torch.cross(f, k2 - k5, dim=-1), dim=-1)
+                n = n * (-1.0 if side == "right" else 1.0)
+                loss = loss + self.w_hand * (w * ((palm - pos) ** 2).sum(-1)).sum()
+                loss = loss + self.w_orient * (ow * (1 + (n * nrm).sum(-1))).sum()
+                loss = loss + self.w_bar * (ow * (f * bar).sum(-1) ** 2).sum()
+                self.debug[side] = ((n * nrm).sum(-1).detach(), (f * bar).sum(-1).detach())
+            # Feet planted, soles on the floor.
+            soles = verts[:, n_col:n_col + n_sole]
+            loss = loss + 300.0 * ((soles - sole0) ** 2).sum(-1).mean(1).sum()
+            # No body vertex inside the object or the floor. Only vertices near the object
+            # (the active set, refreshed every few steps) pay for a differentiable SDF.
+            cv = verts[:, :n_col]
+            if state["refresh"]:
+                with torch.no_grad():
+                    near = self.sdf(cv, part_poses[:, None]) < 0.06
+                state["active"] = torch.nonzero(near, as_tuple=True)
+                state["refresh"] = False
+            act_t, act_v = state["active"]
+            if len(act_t):
+                d = self.sdf(cv[act_t, act_v], part_poses[act_t])
+                loss = loss + 3000.0 * (torch.relu(0.008 - d) ** 2).sum()
+            loss = loss + 3000.0 * (torch.relu(-cv[..., 2]) ** 2).sum()
+            # Posture priors.
+            for name in _FULL:
+                ref = torch.tensor(rig.relaxed.get(name, np.zeros(3)), dtype=torch.float32)
+                scale = reg_w[name]
+                if name.startswith(("upperarm01", "wrist")) and name[-1] not in {
+                        s[0].upper() for s in active_sides}:
+                    scale *= 8.0
+                loss = loss + self.w_prior * scale * ((v[name] - ref) ** 2).sum()
+            for name in rig.twist:
+                loss = loss + 0.02 * (v[name] ** 2).sum()
+            for name in rig.hinge:
+                loss = loss + 0.002 * (torch.sigmoid(v[name]) ** 2).sum()
+            dr = roma.rotvec_composition([v["root_rot"], -root_rot0.expand(T, 3)])
+            loss = loss + 0.2 * (dr ** 2).sum()
+            pelvis_xy = v["root_t"][:, :2]
+            feet_xy = sole0[:, :2].mean(0)
+            loss = loss + 20.0 * (torch.relu((pelvis_xy - feet_xy).norm(dim=-1) - 0.12) ** 2).sum()
+            # Smooth in time: velocity and acceleration of every parameter.
+            for x in v.values():
+                if T > 2:
+                    acc = x[2:] - 2 * x[1:-1] + x[:-2]
+                    loss = loss + 30.0 * (acc ** 2).sum()
+                loss = loss + 1.0 * ((x[1:] - x[:-1]) ** 2).sum()
+            loss.backward()
+            return loss
+
+        for it in range(iters):
+            state["refresh"] = it % 8 == 0
+            opt.step(closure)
+            sched.step()
+
+        with torch.no_grad():
+            params = self._assemble(v, T, curl)
+            out = self.body.forward(params, vertex_ids=ids)
+            err = np.zeros(T)
+            for side in active_sides:
+                pos, *_ = tgt[side]
+                sl = slice(n_col + n_sole, n_col + n_sole + n_palm) if side == "left" else slice(
+                    n_col + n_sole + n_palm, None)
+                e = (out.vertices[:, sl].mean(1) - pos).norm(dim=-1).numpy()
+                err = np.maximum(err, np.where(tl.contact, e, 0.0))
+            dmin = self.sdf(out.vertices[:, :n_col], part_poses[:, None]).min(1).values.numpy()
+        return SolveResult(params.detach(), err, dmin)

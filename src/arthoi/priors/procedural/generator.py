@@ -1,0 +1,362 @@
+"""``arthoi generate``: a complete scene folder (SPEC §2.1) with exact ground truth."""
+
+from __future__ import annotations
+
+import functools
+import time
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from arthoi.config import GenerateConfig
+from arthoi.errors import GenerationError
+from arthoi.geometry import invert_se3, look_at_T_cw, make_se3
+from arthoi.io import atomic_dir, write_json, write_npy, write_npz
+from arthoi.priors.procedural import textures as tx
+from arthoi.priors.procedural.assets import ProceduralObject, make_object
+from arthoi.priors.procedural.choreography import (
+    MotionSolver, build_rig, choose_placement, plan_timeline, _hand_targets)
+from arthoi.priors.procedural.primitives import Primitive, merge_meshes, primitive_mesh, sdf_numpy
+from arthoi.priors.procedural.prompt import parse_prompt
+from arthoi.priors.procedural.render import (
+    HUMAN, OBJECT_MOVING, OBJECT_STATIC, Light, SceneRenderer)
+from arthoi.priors.procedural.sampling import sample_gaussians
+from arthoi.scene.format import SCENE_FORMAT
+from arthoi.scene.gaussians import write_gaussians_ply
+from arthoi.scene.video import write_depth_png, write_mask_png, write_video
+
+
+@dataclass
+class GeneratedScene:
+    root: Path
+    category: str
+    action: str
+    timings: dict[str, float] = field(default_factory=dict)
+    quality: dict = field(default_factory=dict)
+
+
+@functools.lru_cache(maxsize=2)
+def _body_model(name: str = "anny"):
+    from arthoi.body import load_body_model
+
+    return load_body_model(name)
+
+
+def _random_shape(body, rng: np.random.Generator) -> torch.Tensor:
+    ranges = {"gender": (0.0, 1.0), "age": (0.45, 0.85), "muscle": (0.3, 0.7),
+              "weight": (0.3, 0.65), "height": (0.4, 0.72), "proportions": (0.35, 0.65)}
+    vals = [rng.uniform(*ranges.get(n, (0.45, 0.55))) for n in body.shape_names]
+    return torch.tensor(vals, dtype=torch.float32)
+
+
+def _human_colors(body, rest_vertices: np.ndarray, rest_joints: np.ndarray,
+                  rng: np.random.Generator) -> np.ndarray:
+    """[V, 3] clothing and skin colours from each vertex's dominant joint."""
+    names = body.joint_names
+    vj = body.vertex_joint()
+    skin = tx.skin_tone(rng)
+    shirt = rng.uniform(0.1, 0.85, 3)
+    pants = rng.uniform(0.08, 0.5, 3) * rng.uniform(0.6, 1.0)
+    shoes = rng.uniform(0.05, 0.3, 3)
+    hair = rng.uniform([0.05, 0.03, 0.02], [0.45, 0.3, 0.15])
+    long_sleeves = rng.random() < 0.5
+    col = np.tile(skin, (len(vj), 1))
+    for j, n in enumerate(names):
+        sel = vj == j
+        if n.startswith(("spine", "clavicle", "shoulder", "upperarm")) or (
+                long_sleeves and n.startswith("lowerarm")):
+            col[sel] = shirt
+        elif n.startswith(("pelvis", "upperleg", "lowerleg", "root")):
+            col[sel] = pants
+        elif n.startswith(("foot", "toe")):
+            col[sel] = shoes
+        elif n.startswith("eye"):
+            col[sel] = [0.08, 0.06, 0.05]
+    head = names.index("head")
+    hz, hy = rest_joints[head, 2], rest_joints[head, 1]
+    on_head = vj == head
+    hair_sel = on_head & ((rest_vertices[:, 2] > hz + 0.09) | (
+        (rest_vertices[:, 1] > hy + 0.02) & (rest_vertices[:, 2] > hz - 0.02)))
+    col[hair_sel] = hair
+    col *= rng.uniform(0.93, 1.07, (len(col), 1))  # fabric/skin variation
+    return np.clip(col, 0, 1)
+
+
+def _room(obj: ProceduralObject, rng: np.random.Generator):
+    mats = {"floor": tx.Material("floor", tx.planks(rng) if rng.random() < 0.6 else tx.tiles(rng),
+                                 float(rng.uniform(0.8, 1.4))),
+            "wall": tx.Material("wall", tx.plaster(rng), float(rng.uniform(1.0, 2.0)))}
+    back = min(p.pose[1, 3] - p.size.max() for p in obj.primitives + obj.support) - 0.05
+    back = min(back, -0.75)
+    side = float(rng.uniform(2.6, 3.4))
+    I = np.eye(3)
+    room = [Primitive("box", np.array([12.0, 12.0, 0.02]), make_se3(I, [0, 3.0, -0.01]), "floor"),
+            Primitive("box", np.array([12.0, 0.05, 3.2]), make_se3(I, [0, back - 0.025, 1.6]),
+                      "wall"),
+            Primitive("box", np.array([0.05, 12.0, 3.2]), make_se3(I, [-side, 3.0, 1.6]), "wall"),
+            Primitive("box", np.array([0.05, 12.0, 3.2]), make_se3(I, [side, 3.0, 1.6]), "wall")]
+    return room, mats, side
+
+
+def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, person_xy: np.ndarray,
+            side_wall: float, rng: np.random.Generator):
+    """Place a static camera like a person filming: eye height, a few metres away, aimed at
+    the interaction; back off until object and person fit the frame with a margin."""
+    fov = np.deg2rad(rng.uniform(52, 62))
+    f = size / 2 / np.tan(fov / 2)
+    K = np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]])
+    pts = np.concatenate([obj_pts, human_pts])
+    centre = 0.5 * (pts.min(0) + pts.max(0))
+    target = np.array([centre[0], centre[1], float(np.clip(centre[2], 0.7, 1.1))])
+    sign = 1.0 if person_xy[0] >= 0 else -1.0
+    az = sign * np.deg2rad(rng.uniform(5, 25))
+    height = rng.uniform(1.25, 1.7)
+    dist = rng.uniform(2.6, 3.2)
+    margin = 0.05 * size
+    for _ in range(30):
+        eye = target + np.array([np.sin(az) * dist, np.cos(az) * dist, 0.0])
+        eye[2] = height
+        eye[0] = np.clip(eye[0], -side_wall + 0.3, side_wall - 0.3)
+        T_cw = look_at_T_cw(eye, target)
+        xc = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
+        uv = (xc @ K.T)[:, :2] / xc[:, 2:3]
+        if (xc[:, 2] > 0.3).all() and (uv > margin).all() and (uv < size - margin).all():
+            return K, T_cw
+        dist *= 1.08
+    raise GenerationError("could not place a camera that sees the whole interaction")
+
+
+def _lights(rng: np.random.Generator) -> tuple[list[Light], float]:
+    key = Light(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.7, -0.2), -1.0]),
+                float(rng.uniform(2.2, 3.2)), tuple(rng.uniform(0.92, 1.0, 3)))
+    fill = Light(np.array([rng.uniform(-1, 1), rng.uniform(-1.0, -0.3), -0.4]),
+                 float(rng.uniform(0.6, 1.0)))
+    return [key, fill], float(rng.uniform(0.3, 0.42))
+
+
+def _max_penetration(obj, states, vertices) -> float:
+    """Depth (m, >= 0) of the deepest body vertex inside the object over the clip."""
+    worst = 0.0
+    for t, s in enumerate(states):
+        d = sdf_numpy(obj.primitives, vertices[t].astype(np.float64), obj.part_pose(s))
+        worst = max(worst, float(-d.min()))
+    return worst
+
+
+def _hand_handle_distance(obj, states, vertices, hand_ids, contact_sides, contact):
+    """Distance [T] (m) from the closest hand vertex to the handle surface on contact frames
+    (the worst of the holding hands; NaN elsewhere)."""
+    handles = [p for p in obj.primitives if p.role == "handle"]
+    out = np.full(len(states), np.nan)
+    for t in np.nonzero(contact)[0]:
+        P = obj.part_pose(states[t])
+        d = [sdf_numpy(handles, vertices[t, hand_ids[s]], P).min() for s in contact_sides]
+        out[t] = max(d)
+    return out
+
+
+def generate_scene(prompt: str, out: Path, category: str | None = None, seed: int = 0,
+                   config: GenerateConfig | None = None) -> GeneratedScene:
+    """Generate a scene folder at ``out`` (replaced atomically when complete).
+
+    Raises:
+        PromptError: the prompt names no supported object/action.
+        GenerationError: no valid interaction could be made for this seed.
+    """
+    cfg = config or GenerateConfig()
+    cfg.validate()
+    category, action = parse_prompt(prompt, category)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    rng = np.random.default_rng([seed, zlib.crc32(category.encode())])
+    obj = make_object(category, action, rng)
+    body = _body_model("anny")
+    timings["body_model"] = time.perf_counter() - t0
+    shape = _random_shape(body, rng)
+    rig = build_rig(body, shape)
+    T = cfg.frames
+
+    t1 = time.perf_counter()
+    solver = MotionSolver(body, rig, obj, shape)
+    hand_ids = {s: body.hand_vertex_ids(s) for s in ("left", "right")}
+    best = None
+    for attempt in range(cfg.max_attempts):
+        tl = plan_timeline(obj, action, T, rng)
+        targets = {side: v[0][tl.contact] for side, v in _hand_targets(
+            obj, tl, {s: np.zeros(3) for s in ("left", "right")}).items()}
+        placement = choose_placement(obj, targets, rig, tl.states, rng, reach=0.55)
+        result = solver.solve(tl, placement, iters=cfg.ik_iterations)
+        with torch.no_grad():
+            posed = body.forward(result.params)
+        vertices = posed.vertices.numpy().astype(np.float32)
+        grasp_d = _hand_handle_distance(obj, tl.states, vertices, hand_ids,
+                                        [g.side for g in obj.grasps], tl.contact)
+        depth = _max_penetration(obj, tl.states, vertices)
+        score = max(np.nanmax(grasp_d) / cfg.contact_tolerance_m,
+                    depth / cfg.penetration_tolerance_m)
+        if best is None or score < best[0]:
+            best = (score, tl, result, posed, vertices, grasp_d, depth, obj.limits)
+        if score <= 1.0:
+            break
+        # Shrink the joint range and try again: the person could not follow the whole arc.
+        lo, hi = obj.limits
+        obj.limits = (lo, lo + 0.85 * (hi - lo))
+    score, tl, result, posed, vertices, grasp_d, depth, obj.limits = best
+    quality = {"ok": bool(score <= 1.0),
+               "max_hand_handle_distance_m": float(np.nanmax(grasp_d)),
+               "max_penetration_m": float(depth),
+               "contact_tolerance_m": cfg.contact_tolerance_m,
+               "penetration_tolerance_m": cfg.penetration_tolerance_m}
+    if not quality["ok"] and cfg.strict:
+        raise GenerationError(
+            f"{category} seed {seed}: no valid motion after {cfg.max_attempts} attempts "
+            f"(hand {np.nanmax(grasp_d) * 100:.1f} cm from the handle, "
+            f"deepest vertex {depth * 100:.1f} cm inside the object)")
+    timings["motion"] = time.perf_counter() - t1
+    joints = posed.joints.numpy().astype(np.float32)
+    rest = body.forward(_rest_params(body, shape))
+    colors = _human_colors(body, rest.vertices[0].numpy(), rest.joints[0].numpy(), rng)
+
+    # Room, camera, lights.
+    room, room_mats, side_wall = _room(obj, rng)
+    materials = {**obj.materials, **room_mats}
+    obj_pts = np.concatenate([primitive_mesh(p).vertices for p in obj.primitives + obj.support])
+    moving_pts = [primitive_mesh(p).vertices for p in obj.moving]
+    extra = []
+    for s in tl.states[:: max(T // 6, 1)]:
+        P = obj.part_pose(s)
+        extra += [m @ P[:3, :3].T + P[:3, 3] for m in moving_pts]
+    obj_pts = np.concatenate([obj_pts] + extra)
+    human_pts = vertices[:, :: 7].reshape(-1, 3)
+    K, T_cw = _camera(cfg.size, obj_pts, human_pts, result.params.transl[0, :2].numpy(),
+                      side_wall, rng)
+    lights, ambient = _lights(rng)
+
+    # Render.
+    t2 = time.perf_counter()
+    s0 = tl.states[0]
+    P0_inv = invert_se3(obj.part_pose(s0))
+    part_poses = np.stack([obj.part_pose(s) @ P0_inv for s in tl.states])
+    renderer = SceneRenderer(cfg.size, cfg.size, K, T_cw, room, obj.support, obj.primitives,
+                             materials, lights, ambient)
+    frames, depths, labels = [], [], []
+    try:
+        for t in range(T):
+            renderer.set_part_pose(obj.part_pose(tl.states[t]))
+            renderer.set_human(vertices[t], body.faces, colors)
+            rgb, depth, lab = renderer.render()
+            frames.append(rgb)
+            depths.append(depth)
+            labels.append(lab)
+    finally:
+        renderer.close()
+    frames = np.stack(frames)
+    timings["render"] = time.perf_counter() - t2
+
+    # Assets in the initial state, with no part labels in the files the reconstruction reads.
+    t3 = time.perf_counter()
+    gaussians, part_labels = sample_gaussians(obj.primitives, materials, cfg.object_gaussians,
+                                              rng, lights, ambient, part_pose=obj.part_pose(s0))
+    mesh = merge_meshes([primitive_mesh(p.transformed(obj.part_pose(s0)) if p.moving else p)
+                         for p in obj.primitives])
+    env_mesh = merge_meshes([primitive_mesh(p) for p in room + obj.support])
+    timings["assets"] = time.perf_counter() - t3
+
+    contacts = np.zeros((T, 2), bool)
+    for g in obj.grasps:
+        contacts[:, 0 if g.side == "left" else 1] |= tl.contact
+
+    t4 = time.perf_counter()
+    with atomic_dir(out) as tmp:
+        (tmp / "object").mkdir()
+        (tmp / "environment").mkdir()
+        write_gaussians_ply(tmp / "object" / "gaussians.ply", gaussians)
+        _write_glb(tmp / "object" / "mesh.glb", mesh)
+        _write_glb(tmp / "environment" / "mesh.glb", env_mesh)
+        write_video(tmp / "video.mp4", frames, cfg.fps, crf=cfg.video_crf)
+        scene_json = {
+            "format": SCENE_FORMAT,
+            "prompt": prompt,
+            "fps": cfg.fps,
+            "image_size": [cfg.size, cfg.size],
+            "camera": {"K": K.tolist(), "T_cw": T_cw.tolist()},
+            "floor": {"normal": [0.0, 0.0, 1.0], "offset": 0.0},
+            "object": {"gaussians": "object/gaussians.ply", "mesh": "object/mesh.glb"},
+            "environment": {"mesh": "environment/mesh.glb"},
+            "human": {"model": body.name},
+            "video": "video.mp4",
+            "generator": {"name": "arthoi.procedural", "seed": seed, "category": category,
+                          "action": action, "frames": T},
+        }
+        write_json(tmp / "scene.json", scene_json)
+        gt = tmp / "gt"
+        for sub in ("part", "object", "human"):
+            (gt / "masks" / sub).mkdir(parents=True)
+        (gt / "depth").mkdir()
+        for t in range(T):
+            lab = labels[t]
+            write_mask_png(gt / "masks" / "part" / f"{t:05d}.png", lab == OBJECT_MOVING)
+            write_mask_png(gt / "masks" / "object" / f"{t:05d}.png",
+                           (lab == OBJECT_MOVING) | (lab == OBJECT_STATIC))
+            write_mask_png(gt / "masks" / "human" / f"{t:05d}.png", lab == HUMAN)
+            write_depth_png(gt / "depth" / f"{t:05d}.png", depths[t])
+        write_json(gt / "articulation.json", {
+            "type": obj.joint_type, "axis": obj.axis, "pivot": obj.pivot,
+            "limits": list(obj.limits), "states": tl.states, "frame": "world",
+            "units": "rad" if obj.joint_type == "revolute" else "m",
+        })
+        write_npy(gt / "part_poses.npy", part_poses.astype(np.float64))
+        # The exact solid the asset was sampled from, in the initial state (for gt checks).
+        write_json(gt / "object_primitives.json", [
+            {"kind": p.kind, "size": p.size, "moving": p.moving, "role": p.role,
+             "pose": (obj.part_pose(s0) @ p.pose) if p.moving else p.pose}
+            for p in obj.primitives])
+        write_npy(gt / "part_labels.npy", part_labels)
+        write_npy(gt / "contacts.npy", contacts)
+        write_npz(gt / "human.npz", joints=joints, joint_names=np.array(body.joint_names),
+                  vertices=vertices, faces=body.faces.astype(np.int32),
+                  **result.params.to_numpy(), shape_names=np.array(body.shape_names),
+                  model=np.array(body.name))
+        write_json(gt / "meta.json", {
+            "category": category, "action": action, "seed": seed,
+            "timeline": {"reach": tl.t_reach, "grasp": tl.t_grasp, "release": tl.t_release,
+                         "lets_go": tl.release},
+            "grasps": [{"side": g.side, "point": g.point, "normal": g.normal,
+                        "bar_axis": g.bar_axis} for g in obj.grasps],
+            "handle_distance_m": np.nan_to_num(grasp_d, nan=-1.0),
+            "quality": quality,
+        })
+        _contact_sheet(tmp / "contact_sheet.png", frames, labels)
+    timings["write"] = time.perf_counter() - t4
+    timings["total"] = time.perf_counter() - t0
+    return GeneratedScene(Path(out), category, action, timings, quality)
+
+
+def _rest_params(body, shape):
+    p = body.zero_params(1)
+    p.shape = shape
+    return p
+
+
+def _write_glb(path: Path, mesh) -> None:
+    import trimesh
+
+    from arthoi.io import atomic_path
+
+    tm = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, process=True)
+    with atomic_path(path) as tmp:
+        tm.export(tmp, file_type="glb")
+
+
+def _contact_sheet(path: Path, frames: np.ndarray, labels: list[np.ndarray], n: int = 4) -> None:
+    import imageio.v2 as imageio
+
+    from arthoi.io import atomic_path
+
+    idx = np.linspace(0, len(frames) - 1, n).round().astype(int)
+    row = np.concatenate([frames[i] for i in idx], axis=1)
+    with atomic_path(path) as tmp:
+        imageio.imwrite(tmp, row, format="PNG")
