@@ -56,7 +56,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from arthoi.bench.generate import run_generate_bench
 
         return run_generate_bench(frames=args.frames, size=args.size, seeds=args.seeds,
-                                  json_path=args.json, categories=args.categories)
+                                  json_path=args.json, categories=args.categories,
+                                  sheets_dir=args.sheets)
     if args.what == "raster":
         from arthoi.bench.raster import run_raster_bench
 
@@ -95,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--size", type=int, default=256)
     b.add_argument("--seeds", type=int, nargs="+", default=[0])
     b.add_argument("--categories", nargs="+", choices=CATEGORIES)
+    b.add_argument("--sheets", help="generate: copy each scene's contact sheet into this folder")
     b.set_defaults(func=_cmd_bench)
     return p
 

@@ -29,7 +29,7 @@ PROMPTS = {
 
 
 def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=None,
-                       categories=None) -> int:
+                       categories=None, sheets_dir=None) -> int:
     from arthoi.perception.pose import pose_detection_rate
     from arthoi.priors.procedural.generator import _body_model, generate_scene
     from arthoi.scene.video import read_video
@@ -56,6 +56,11 @@ def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=
                 row = {"category": cat, "seed": seed, "seconds": dt, "pose_detection": rate,
                        **gt, "timings": res.timings}
                 rows.append(row)
+                if sheets_dir:
+                    import shutil
+
+                    Path(sheets_dir).mkdir(parents=True, exist_ok=True)
+                    shutil.copy(out / "contact_sheet.png", Path(sheets_dir) / f"{cat}_{seed}.png")
                 print(f"{cat:16s} {seed:4d} {dt:7.1f} {100 * rate:10.1f} "
                       f"{100 * gt['part_mask_inside']:11.1f} "
                       f"{100 * gt['max_hand_handle_distance_m']:14.2f} "

@@ -105,15 +105,11 @@ def _bar_handle(center, length, vertical, standoff, mat, thickness=0.014) -> lis
     return parts
 
 
-def _bar_grasp(side: str, bar_center, standoff, thickness, normal) -> Grasp:
-    """Hold a bar handle with the palm on the bar's face that looks along ``normal``.
-
-    A vertical door bar is gripped from the free-edge side (fingers curl into the gap behind
-    it); a horizontal drawer bar from above.
-    """
+def _bar_grasp(side: str, bar_center, standoff, thickness, normal, vertical=True) -> Grasp:
+    """Hold a bar handle with the palm on the bar's face that looks along ``normal`` (its
+    outer face, +y at state 0): the fingers lie across the bar and curl round it."""
     normal = np.asarray(normal, float)
     centre = np.asarray(bar_center, float) + [0, standoff, 0]
-    vertical = abs(normal[2]) < 0.5
     return Grasp(side, centre + normal * thickness / 2, normal,
                  np.array([0.0, 0.0, 1.0]) if vertical else np.array([1.0, 0.0, 0.0]))
 
@@ -137,7 +133,7 @@ def _hinged_door_object(category, rng, W, D, H, z0, door_h, door_z0, materials, 
     else:
         x_h, e = door_x0 + door_w, np.array([-1.0, 0, 0])
     x_free = x_h + e[0] * door_w
-    standoff = 0.035
+    standoff = 0.045
     bar_c = np.array([x_free - e[0] * 0.055, td, handle_z])
     prims += _bar_handle(bar_c, handle_len, True, standoff, handle_mat)
     # The hand on the free-edge side pulls (a person facing -y has +x on their left).
@@ -146,7 +142,7 @@ def _hinged_door_object(category, rng, W, D, H, z0, door_h, door_z0, materials, 
     pivot = np.array([x_h, 0.0, door_z0])
     hi = np.deg2rad(range_deg)
     return ProceduralObject(category, "revolute", axis, pivot, (0.0, float(hi)), prims, materials,
-                            [_bar_grasp(side, bar_c, standoff, 0.014, e)],
+                            [_bar_grasp(side, bar_c, standoff, 0.014, [0.0, 1.0, 0.0])],
                             extent_x=(-W / 2, W / 2))
 
 
@@ -176,7 +172,7 @@ def make_cabinet(rng) -> ProceduralObject:
 
 
 def make_fridge(rng) -> ProceduralObject:
-    W, D, H = rng.uniform(0.58, 0.72), rng.uniform(0.6, 0.7), rng.uniform(1.6, 1.85)
+    W, D, H = rng.uniform(0.55, 0.68), rng.uniform(0.6, 0.7), rng.uniform(1.6, 1.85)
     shell = _metal_or_paint(rng, "body")
     door = Material("door", tx.with_labels(rng, shell.texture, n=3), shell.tile_m,
                     shell.roughness, shell.metallic)
@@ -197,7 +193,7 @@ def make_fridge(rng) -> ProceduralObject:
     mats["inner_goods"] = Material("inner_goods", tx.with_labels(
         rng, tx.painted(rng, rng.uniform(0.2, 0.9, 3)), n=2), 0.15)
     return _hinged_door_object("fridge", rng, W, D, H, z0, H - 0.004, z0 + 0.002, mats, "body",
-                               "inner", "door", "handle", 3, rng.uniform(60, 85),
+                               "inner", "door", "handle", 3, rng.uniform(50, 80),
                                rng.uniform(0.95, 1.15), rng.uniform(0.35, 0.6), extra=extra)
 
 
@@ -254,7 +250,7 @@ def make_washing_machine(rng) -> ProceduralObject:
         "handle": Material("handle", tx.painted(rng, rng.uniform(0.1, 0.4, 3)), 0.1),
     }
     r = rng.uniform(0.15, 0.19)
-    cz = rng.uniform(0.42, 0.5)
+    cz = rng.uniform(0.5, 0.56)
     tk = 0.02
     # A solid cabinet with a drum cavity: front plate with a hole approximated by the drum.
     prims = [
@@ -270,20 +266,20 @@ def make_washing_machine(rng) -> ProceduralObject:
               _cyl(r * 1.08, tk * 0.6, [0, 0.02 + tk * 0.3, cz], "y", "ring", True, "door_ring")]
     hx = sgn * (r * 1.08 - 0.03)
     handle_c = np.array([hx, 0.02 + tk, cz])
-    prims += _bar_handle(handle_c, 0.1, True, 0.03, "handle")
+    prims += _bar_handle(handle_c, 0.1, True, 0.045, "handle")
     e = np.array([sgn, 0.0, 0.0])
     side = "right" if e[0] < 0 else "left"
     axis = np.cross(e, [0.0, 1.0, 0.0])
     pivot = np.array([x_h, 0.02, cz])
     return ProceduralObject("washing_machine", "revolute", axis, pivot,
                             (0.0, float(np.deg2rad(rng.uniform(70, 100)))), prims, mats,
-                            [_bar_grasp(side, handle_c, 0.03, 0.014, e)],
+                            [_bar_grasp(side, handle_c, 0.045, 0.014, [0.0, 1.0, 0.0])],
                             extent_x=(-W / 2, W / 2))
 
 
 def make_drawer(rng) -> ProceduralObject:
-    W, D, H = rng.uniform(0.5, 0.8), rng.uniform(0.42, 0.52), rng.uniform(0.85, 1.1)
-    n = int(rng.integers(2, 5))
+    W, D, H = rng.uniform(0.5, 0.8), rng.uniform(0.42, 0.52), rng.uniform(1.0, 1.25)
+    n = int(rng.integers(3, 6))
     mats = {
         "body": Material("body", tx.wood(rng), 0.6),
         "inner": Material("inner", tx.wood(rng), 0.4),
@@ -313,12 +309,12 @@ def make_drawer(rng) -> ProceduralObject:
                 _box([dw, 0.012, dh], [0, -dd + 0.006, zb + dh / 2], "inner", True),
             ]
             bar_c = np.array([0.0, 0.02, zc])
-            prims += _bar_handle(bar_c, rng.uniform(0.1, 0.2), False, 0.03, "handle")
-            grasp = _bar_grasp("right" if rng.random() < 0.7 else "left", bar_c, 0.03, 0.014,
-                               [0.0, 0.0, 1.0])
+            prims += _bar_handle(bar_c, rng.uniform(0.12, 0.2), False, 0.045, "handle")
+            grasp = _bar_grasp("right" if rng.random() < 0.7 else "left", bar_c, 0.045, 0.014,
+                               [0.0, 1.0, 0.0], vertical=False)
         else:
             prims.append(_cyl(0.012, 0.025, [0, 0.0325, zc], "y", "handle"))
-    travel = min(rng.uniform(0.22, 0.34), D - 0.1)
+    travel = min(rng.uniform(0.15, 0.25), D - 0.1)
     return ProceduralObject("drawer", "prismatic", np.array([0.0, 1.0, 0.0]),
                             np.array([0.0, 0.0, z0 + tk + slot * (top + 0.5)]), (0.0, travel),
                             prims, mats, [grasp], extent_x=(-W / 2, W / 2))
@@ -361,7 +357,7 @@ def make_laptop(rng) -> ProceduralObject:
 def make_box(rng, pull: bool = False) -> ProceduralObject:
     """A rigid box on the floor; pushed away (-y) with palms on its front face, or pulled
     towards the person (+y) holding its side faces."""
-    W, D, H = rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.6), rng.uniform(0.55, 0.8)
+    W, D, H = rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.6), rng.uniform(0.75, 0.95)
     mats = {"box": Material("box", tx.cardboard(rng), max(W, D, H) * 1.05, 0.9)
             if rng.random() < 0.6 else Material("box", tx.wood(rng), 0.5)}
     prims = [_box([W, D, H], [0, -D / 2, H / 2], "box", True, "handle")]

@@ -16,7 +16,7 @@ import torch
 
 from arthoi.body.base import BodyModel, BodyParams
 from arthoi.priors.procedural.assets import ProceduralObject
-from arthoi.priors.procedural.primitives import TorchSDF
+from arthoi.priors.procedural.primitives import Collider, TorchSDF
 
 
 def min_jerk(tau: np.ndarray) -> np.ndarray:
@@ -60,7 +60,7 @@ _FULL = ["spine05", "spine04", "spine03", "spine02", "spine01", "neck01",
          "clavicle.L", "shoulder01.L", "upperarm01.L", "wrist.L",
          "clavicle.R", "shoulder01.R", "upperarm01.R", "wrist.R",
          "upperleg01.L", "foot.L", "upperleg01.R", "foot.R"]
-_REG = {"spine05": 2.0, "spine04": 1.0, "spine03": 1.0, "spine02": 1.0, "spine01": 1.0,
+_REG = {"spine05": 1.0, "spine04": 0.5, "spine03": 0.5, "spine02": 0.5, "spine01": 0.5,
         "neck01": 3.0, "clavicle.L": 8.0, "clavicle.R": 8.0, "shoulder01.L": 8.0,
         "shoulder01.R": 8.0, "upperarm01.L": 0.3, "upperarm01.R": 0.3, "wrist.L": 1.0,
         "wrist.R": 1.0, "upperleg01.L": 1.0, "upperleg01.R": 1.0, "foot.L": 1.0, "foot.R": 1.0}
@@ -76,10 +76,12 @@ class BodyRig:
     sole_ids: np.ndarray  # vertices on the soles
     collide_ids: np.ndarray  # vertex subset used for collision
     hand_ids: dict[str, np.ndarray]
+    grip_ids: np.ndarray  # finger and palm vertices: they may wrap the handle
     relaxed: dict[str, np.ndarray]  # joint -> axis-angle of the relaxed standing pose
     floor_height: float  # root height that puts the soles on the floor
     shoulder_offset: dict[str, np.ndarray]  # side -> shoulder position relative to the root
     finger_curl: dict[str, list[tuple[str, np.ndarray]]]  # side -> (joint, flexion axis)
+    stature: float = 1.0  # body height / 1.7 m
 
 
 def build_rig(body: BodyModel, shape: torch.Tensor) -> BodyRig:
@@ -140,12 +142,19 @@ def build_rig(body: BodyModel, shape: torch.Tensor) -> BodyRig:
         soles.append(fv[V[fv, 2] < V[:, 2].min() + 0.012])
     rng = np.random.default_rng(0)
     all_ids = np.arange(body.num_vertices)
+    # Collision vertices: a sample of the body, and every vertex of the forearms and hands
+    # (they work next to the object's surfaces).
+    arm_joints = [j for j, n in enumerate(body.joint_names)
+                  if n.startswith(("lowerarm", "wrist", "finger", "metacarpal"))]
+    arms = np.nonzero(np.isin(body.vertex_joint(), arm_joints))[0]
     collide = np.unique(np.concatenate([
-        rng.choice(all_ids, size=min(2500, len(all_ids)), replace=False),
-        rng.choice(hands["left"], size=min(300, len(hands["left"])), replace=False),
-        rng.choice(hands["right"], size=min(300, len(hands["right"])), replace=False)]))
-    return BodyRig(hinge, twist, palm, np.concatenate(soles), collide, hands, relaxed,
-                   float(-V[:, 2].min() - J[0, 2]), shoulder, curl)
+        rng.choice(all_ids, size=min(2500, len(all_ids)), replace=False), arms]))
+    grip_joints = [j for j, n in enumerate(body.joint_names)
+                   if n.startswith(("finger", "metacarpal"))]
+    grip = np.nonzero(np.isin(body.vertex_joint(), grip_joints))[0]
+    return BodyRig(hinge, twist, palm, np.concatenate(soles), collide, hands, grip, relaxed,
+                   float(-V[:, 2].min() - J[0, 2]), shoulder, curl,
+                   float((V[:, 2].max() - V[:, 2].min()) / 1.7))
 
 
 @dataclass
@@ -160,22 +169,28 @@ def _yaw_matrix(yaw: float) -> np.ndarray:
 
 
 def choose_placement(obj: ProceduralObject, targets: dict[str, np.ndarray], rig: BodyRig,
-                     states: np.ndarray, rng: np.random.Generator, reach: float) -> Placement:
+                     states: np.ndarray, rng: np.random.Generator, reach: float,
+                     ) -> tuple[Placement, float]:
     """Grid-search where to stand so every hand target is within comfortable reach while the
-    body stays clear of the object at every state."""
+    body stays clear of the object at every state.
+
+    Returns the placement and the largest shoulder-to-target distance it leaves (m), which is
+    infinite when no position keeps the body clear of the object.
+    """
     from arthoi.priors.procedural.primitives import sdf_numpy
 
     pts = np.concatenate(list(targets.values()))
     centre = pts[:, :2].mean(0)
-    xs = np.arange(-1.3, 1.3001, 0.04)
-    ys = np.arange(0.15, 1.6001, 0.04)
+    xs = np.arange(-1.3, 1.3001, 0.05)
+    ys = np.arange(0.15, 1.6001, 0.05)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     cand = np.stack([X.ravel(), Y.ravel()], 1)
     # Clearance of a body-sized column (probes around the root) from the object at every state.
     probes = []
     for z in (0.1, 0.5, 0.9, 1.3):
-        for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
-            probes.append([0.2 * np.cos(a), 0.2 * np.sin(a), z])
+        for a in np.linspace(0, 2 * np.pi, 12, endpoint=False):
+            r = 0.2 if z < 0.8 else 0.27  # room to lean forward
+            probes.append([r * np.cos(a), r * np.sin(a), z])
     probes = np.array(probes)
     step = max(len(states) // 8, 1)
     clear = np.full(len(cand), np.inf)
@@ -185,7 +200,8 @@ def choose_placement(obj: ProceduralObject, targets: dict[str, np.ndarray], rig:
         q = cand[:, None, :] + probes[None, :, :2]
         q3 = np.concatenate([q, np.broadcast_to(probes[None, :, 2:], q.shape[:2] + (1,))], -1)
         clear = np.minimum(clear, sdf_numpy(prims, q3, P).min(1))
-    cost = np.where(clear > 0.04, 0.0, 1e3 + 1e3 * (0.04 - clear))
+    cost = np.where(clear > 0.05, 0.0, 1e6 * (1.0 + 0.05 - clear))  # clearance first
+    worst = np.zeros(len(cand))
     for side, tp in targets.items():
         d = centre - cand
         yaw = np.arctan2(d[:, 0], -d[:, 1])  # R_z(yaw) @ (0, -1) points along d
@@ -194,16 +210,19 @@ def choose_placement(obj: ProceduralObject, targets: dict[str, np.ndarray], rig:
         sh = np.stack([cand[:, 0] + c * off[0] - s * off[1], cand[:, 1] + s * off[0] + c * off[1]],
                       1)
         sh_z = rig.floor_height + off[2]
-        dist = np.sqrt(((tp[None, :, :2] - sh[:, None]) ** 2).sum(-1)
-                       + (tp[None, :, 2] - sh_z) ** 2)
+        # Bending and crouching lower the shoulder by up to ~0.4 m for low handles.
+        dz = np.clip(np.abs(tp[None, :, 2] - sh_z) - 0.4 * rig.stature, 0, None)
+        dist = np.sqrt(((tp[None, :, :2] - sh[:, None]) ** 2).sum(-1) + dz ** 2)
         cost += (np.clip(dist - reach, 0, None) ** 2).sum(1) * 50
+        worst = np.maximum(worst, dist.max(1))
         cost += (np.clip(0.3 - dist, 0, None) ** 2).sum(1) * 50
         horiz = np.sqrt(((tp[None, :, :2] - cand[:, None]) ** 2).sum(-1))
         cost += (np.clip(0.3 - horiz, 0, None) ** 2).sum(1) * 20
     cost += 0.05 * rng.random(len(cand))  # break ties differently per seed
     best = int(np.argmin(cost))
     d = centre - cand[best]
-    return Placement(cand[best], float(np.arctan2(d[0], -d[1])))
+    far = float(worst[best]) if clear[best] > 0.05 else float("inf")
+    return Placement(cand[best], float(np.arctan2(d[0], -d[1]))), far
 
 
 @dataclass
@@ -254,9 +273,19 @@ class MotionSolver:
         self.body, self.rig, self.obj, self.shape = body, rig, obj, shape
         self.names = body.joint_names
         self.sdf = TorchSDF(obj.primitives + obj.support)
-        self.w_orient, self.w_bar, self.w_prior = 0.5, 0.3, 0.2
+        self.collider = Collider(obj.primitives + obj.support)
+        # Hands may wrap the handle (a 14 mm bar cannot be entered by 1 cm): they collide with
+        # everything else.
+        self.is_handle = [p.role.startswith("handle") and float(np.min(p.size)) < 0.03
+                          for p in obj.primitives + obj.support]
+        self.w_orient, self.w_bar, self.w_prior = 2.0, 2.0, 0.2
         self.lr = 0.03
-        self.w_hand = 3000.0
+        self.w_hand = 20000.0
+        self.w_hand_collision = 5000.0
+        self.w_collision, self.margin, self.hand_margin = 20000.0, 0.01, 0.003
+        self.w_head = 5.0
+        self.repairs, self.repair_iterations, self.repair_threshold = 2, 40, 0.02
+        self.free_fraction = 0.5
         self.debug = {}
 
     def _assemble(self, v: dict[str, torch.Tensor], T: int, curl: torch.Tensor) -> BodyParams:
@@ -273,7 +302,7 @@ class MotionSolver:
             cols.append((self.names.index(name) - 1, v[name][:, None] * torch.tensor(axis, dtype=torch.float32)))
         for side, chain in self.rig.finger_curl.items():
             for jn, axis in chain:
-                amount = 0.35 if jn.startswith("finger1") else 0.55
+                amount = 0.1 if jn.startswith("finger1") else 0.18
                 cols.append((self.names.index(jn) - 1,
                              (curl[side] * amount)[:, None] * torch.tensor(axis, dtype=torch.float32)))
         index = torch.tensor([c[0] for c in cols])
@@ -317,6 +346,9 @@ class MotionSolver:
         ids = torch.tensor(np.concatenate([rig.collide_ids, rig.sole_ids, rig.palm_ids["left"],
                                            rig.palm_ids["right"]]))
         n_col, n_sole = len(rig.collide_ids), len(rig.sole_ids)
+        # Fingers and palms may touch the handle: a thinner safety margin than the body.
+        is_hand = np.isin(rig.collide_ids, rig.grip_ids)
+        hand_t = torch.tensor(is_hand)
         n_palm = len(rig.palm_ids["left"])
 
         # Rest palm positions (relaxed pose, at the placement) and the planted soles.
@@ -343,7 +375,7 @@ class MotionSolver:
             v[k] = v[k].detach()
         opt = torch.optim.Adam([x for k, x in v.items() if k not in idle], lr=self.lr)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iters, eta_min=self.lr * 0.1)
-        state = {"refresh": True, "active": None}
+        state = {"refresh": True, "active": None, "collide": False}
         idx = self.names.index
         def closure():
             opt.zero_grad()
@@ -366,23 +398,34 @@ class MotionSolver:
                 n = n * (-1.0 if side == "right" else 1.0)
                 loss = loss + self.w_hand * (w * ((palm - pos) ** 2).sum(-1)).sum()
                 loss = loss + self.w_orient * (ow * (1 + (n * nrm).sum(-1))).sum()
-                loss = loss + self.w_bar * (ow * (f * bar).sum(-1) ** 2).sum()
+                # Fingers lie along the surface, across the bar (never poking into the part).
+                loss = loss + self.w_bar * (ow * ((f * bar).sum(-1) ** 2
+                                                  + (f * nrm).sum(-1) ** 2)).sum()
                 self.debug[side] = ((n * nrm).sum(-1).detach(), (f * bar).sum(-1).detach())
+            # Head upright (people look at the handle, they do not throw their head back).
+            head_dir = torch.nn.functional.normalize(
+                out.joints[:, idx("head")] - out.joints[:, idx("neck01")], dim=-1)
+            loss = loss + self.w_head * (1 - head_dir[:, 2]).sum()
             # Feet planted, soles on the floor.
             soles = verts[:, n_col:n_col + n_sole]
             loss = loss + 300.0 * ((soles - sole0) ** 2).sum(-1).mean(1).sum()
             # No body vertex inside the object or the floor. Only vertices near the object
             # (the active set, refreshed every few steps) pay for a differentiable SDF.
             cv = verts[:, :n_col]
-            if state["refresh"]:
-                with torch.no_grad():
-                    near = self.sdf(cv, part_poses[:, None]) < 0.06
-                state["active"] = torch.nonzero(near, as_tuple=True)
+            if not state["collide"]:
+                pass
+            elif state["refresh"]:
+                state["active"] = (
+                    self.collider.near_pairs(cv[:, ~hand_t], part_poses, 0.05),
+                    self.collider.near_pairs(cv[:, hand_t], part_poses, 0.05,
+                                             skip=self.is_handle))
                 state["refresh"] = False
-            act_t, act_v = state["active"]
-            if len(act_t):
-                d = self.sdf(cv[act_t, act_v], part_poses[act_t])
-                loss = loss + 3000.0 * (torch.relu(0.008 - d) ** 2).sum()
+            if state["collide"]:
+                loss = loss + self.w_collision * (
+                    self.collider.penalty(cv[:, ~hand_t], part_poses, state["active"][0],
+                                          self.margin)
+                    + self.w_hand_collision / self.w_collision * self.collider.penalty(
+                        cv[:, hand_t], part_poses, state["active"][1], self.hand_margin))
             loss = loss + 3000.0 * (torch.relu(-cv[..., 2]) ** 2).sum()
             # Posture priors.
             for name in _FULL:
@@ -410,14 +453,9 @@ class MotionSolver:
             loss.backward()
             return loss
 
-        for it in range(iters):
-            state["refresh"] = it % 8 == 0
-            opt.step(closure)
-            sched.step()
-
-        with torch.no_grad():
-            params = self._assemble(v, T, curl)
-            out = self.body.forward(params, vertex_ids=ids)
+        def palm_errors() -> np.ndarray:
+            with torch.no_grad():
+                out = self.body.forward(self._assemble(v, T, curl), vertex_ids=ids)
             err = np.zeros(T)
             for side in active_sides:
                 pos, *_ = tgt[side]
@@ -425,5 +463,43 @@ class MotionSolver:
                     n_col + n_sole + n_palm, None)
                 e = (out.vertices[:, sl].mean(1) - pos).norm(dim=-1).numpy()
                 err = np.maximum(err, np.where(tl.contact, e, 0.0))
+            return err
+
+        # Reach first without collisions (contact with surfaces early on traps the hand on the
+        # wrong side), then push the body out of the object from that warm start.
+        free_iters = int(self.free_fraction * iters)
+        for it in range(iters):
+            state["collide"] = it >= free_iters
+            state["refresh"] = (it - free_iters) % 8 == 0
+            opt.step(closure)
+            sched.step()
+        # Repair: frames stuck in a poor local minimum (the hand caught on the wrong side of
+        # the moving part) restart from their good neighbours' interpolated pose.
+        for _ in range(self.repairs):
+            bad = palm_errors() > self.repair_threshold
+            if not bad.any() or bad.all():
+                break
+            good = np.nonzero(~bad)[0]
+            with torch.no_grad():
+                for x in v.values():
+                    if not x.requires_grad:
+                        continue
+                    flat = x.reshape(T, -1)
+                    for t in np.nonzero(bad)[0]:
+                        lo, hi = good[good < t], good[good > t]
+                        a = lo[-1] if len(lo) else hi[0]
+                        b = hi[0] if len(hi) else lo[-1]
+                        w = 0.0 if a == b else (t - a) / (b - a)
+                        flat[t] = (1 - w) * flat[a] + w * flat[b]
+            opt = torch.optim.Adam([x for k, x in v.items() if k not in idle], lr=self.lr * 0.3)
+            for it in range(self.repair_iterations):
+                state["refresh"] = it % 8 == 0
+                state["collide"] = True
+                opt.step(closure)
+
+        err = palm_errors()
+        with torch.no_grad():
+            params = self._assemble(v, T, curl)
+            out = self.body.forward(params, vertex_ids=ids)
             dmin = self.sdf(out.vertices[:, :n_col], part_poses[:, None]).min(1).values.numpy()
         return SolveResult(params.detach(), err, dmin)

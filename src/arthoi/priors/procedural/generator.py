@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -27,6 +28,9 @@ from arthoi.priors.procedural.sampling import sample_gaussians
 from arthoi.scene.format import SCENE_FORMAT
 from arthoi.scene.gaussians import write_gaussians_ply
 from arthoi.scene.video import write_depth_png, write_mask_png, write_video
+
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -111,8 +115,11 @@ def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, person_xy: np
     pts = np.concatenate([obj_pts, human_pts])
     centre = 0.5 * (pts.min(0) + pts.max(0))
     target = np.array([centre[0], centre[1], float(np.clip(centre[2], 0.7, 1.1))])
-    sign = 1.0 if person_xy[0] >= 0 else -1.0
-    az = sign * np.deg2rad(rng.uniform(5, 25))
+    # Film from the side opposite the person's offset (a door's hinge side), so the person is
+    # seen from the front-side and does not hide the handle; a centred person from either side.
+    offset = person_xy[0] - 0.5 * (obj_pts[:, 0].min() + obj_pts[:, 0].max())
+    sign = -np.sign(offset) if abs(offset) > 0.15 else rng.choice([-1.0, 1.0])
+    az = sign * np.deg2rad(rng.uniform(50, 75))
     height = rng.uniform(1.25, 1.7)
     dist = rng.uniform(2.6, 3.2)
     margin = 0.05 * size
@@ -183,12 +190,25 @@ def generate_scene(prompt: str, out: Path, category: str | None = None, seed: in
     solver = MotionSolver(body, rig, obj, shape)
     hand_ids = {s: body.hand_vertex_ids(s) for s in ("left", "right")}
     best = None
+    full_range = obj.limits[1] - obj.limits[0]
     for attempt in range(cfg.max_attempts):
-        tl = plan_timeline(obj, action, T, rng)
-        targets = {side: v[0][tl.contact] for side, v in _hand_targets(
-            obj, tl, {s: np.zeros(3) for s in ("left", "right")}).items()}
-        placement = choose_placement(obj, targets, rig, tl.states, rng, reach=0.55)
+        # Where to stand; a joint range the person cannot follow with planted feet is shrunk
+        # until the whole handle path is within reach.
+        for _ in range(8):
+            tl = plan_timeline(obj, action, T, np.random.default_rng([seed, attempt]))
+            targets = {side: v[0][tl.contact] for side, v in _hand_targets(
+                obj, tl, {s: np.zeros(3) for s in ("left", "right")}).items()}
+            placement, far = choose_placement(obj, targets, rig, tl.states, rng,
+                                              reach=0.85 * cfg.max_reach_m * rig.stature)
+            lo, hi = obj.limits
+            if far <= cfg.max_reach_m * rig.stature or (hi - lo) < 0.3 * full_range:
+                break
+            obj.limits = (lo, lo + 0.88 * (hi - lo))
+        ta = time.perf_counter()
         result = solver.solve(tl, placement, iters=cfg.ik_iterations)
+        log.info("attempt %d: range %.3f, reach %.2f m, solve %.1f s, palm error max %.3f m",
+                 attempt, obj.limits[1] - obj.limits[0], far, time.perf_counter() - ta,
+                 float(result.palm_error.max()))
         with torch.no_grad():
             posed = body.forward(result.params)
         vertices = posed.vertices.numpy().astype(np.float32)

@@ -182,3 +182,74 @@ class TorchSDF:
             d = local_sdf(p.kind, self.sizes[i], xl)
             out = d if out is None else torch.minimum(out, d)
         return out
+
+
+class Collider:
+    """Collision penalty of points against each primitive separately, with sphere culling.
+
+    The penalty sum_i sum_x relu(margin - sdf_i(x))^2 over primitives i bounds the penalty of
+    the union from above and needs no min over primitives, so each primitive only sees the
+    points near its bounding sphere (found once per refresh, without gradients).
+    """
+
+    def __init__(self, prims: list[Primitive], dtype=torch.float32):
+        self.prims = prims
+        self.inv0 = torch.tensor(np.stack([np.linalg.inv(p.pose) for p in prims]), dtype=dtype)
+        self.centres = torch.tensor(np.stack([p.pose[:3, 3] for p in prims]), dtype=dtype)
+        self.radii = torch.tensor([np.linalg.norm(p.size) / 2 for p in prims], dtype=dtype)
+        self.sizes = [torch.tensor(np.asarray(p.size), dtype=dtype) for p in prims]
+        self.dtype = dtype
+
+    def near_pairs(self, x: torch.Tensor, part_poses: torch.Tensor, radius: float,
+                   skip: list[bool] | None = None):
+        """For each primitive, the (t, v) indices of points x [T, V, 3] within ``radius`` of
+        its surface (or inside it) at each frame's state (part_poses [T, 4, 4]). A bounding
+        sphere test first discards primitives no point comes near."""
+        pairs = []
+        with torch.no_grad():
+            inv_part = torch.linalg.inv(part_poses)
+            for i, p in enumerate(self.prims):
+                if skip is not None and skip[i]:
+                    pairs.append(None)
+                    continue
+                c = self.centres[i]
+                if p.moving:
+                    c = (part_poses[:, :3, :3] @ c) + part_poses[:, :3, 3]  # [T, 3]
+                    d = (x - c[:, None]).norm(dim=-1)
+                else:
+                    d = (x - c).norm(dim=-1)
+                cand = d < self.radii[i] + radius
+                if not cand.any():
+                    pairs.append(None)
+                    continue
+                t, v = torch.nonzero(cand, as_tuple=True)
+                inv = self.inv0[i]
+                pts = x[t, v]
+                if p.moving:
+                    inv = inv @ inv_part[t]
+                    xl = (inv[:, :3, :3] @ pts[..., None])[..., 0] + inv[:, :3, 3]
+                else:
+                    xl = pts @ inv[:3, :3].T + inv[:3, 3]
+                keep = local_sdf(p.kind, self.sizes[i], xl) < radius
+                pairs.append((t[keep], v[keep]) if keep.any() else None)
+        return pairs
+
+    def penalty(self, x: torch.Tensor, part_poses: torch.Tensor, pairs, margin: float):
+        """Sum of squared margin violations. part_poses [T, 4, 4] (its inverse is cached)."""
+        if getattr(self, "_poses_key", None) is not part_poses:
+            self._poses_key, self._inv_part = part_poses, torch.linalg.inv(part_poses)
+        total = x.new_zeros(())
+        for i, p in enumerate(self.prims):
+            if pairs[i] is None:
+                continue
+            t, v = pairs[i]
+            pts = x[t, v]
+            inv = self.inv0[i]
+            if p.moving:
+                inv = inv @ self._inv_part[t]
+                xl = (inv[:, :3, :3] @ pts[..., None])[..., 0] + inv[:, :3, 3]
+            else:
+                xl = pts @ inv[:3, :3].T + inv[:3, 3]
+            d = local_sdf(p.kind, self.sizes[i], xl)
+            total = total + (torch.relu(margin - d) ** 2).sum()
+        return total

@@ -1,0 +1,121 @@
+"""The procedural prior on one small scene: files, formats and ground-truth self-consistency."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from arthoi.errors import SceneError
+from arthoi.scene.format import load_scene
+from arthoi.scene.gaussians import read_gaussians_ply
+from arthoi.scene.video import read_mask_png, read_video
+from arthoi.validate import contact_and_penetration, part_mask_consistency
+
+
+def test_scene_folder_is_valid(small_scene):
+    root = small_scene.root
+    scene = load_scene(root)
+    assert scene.image_size == (256, 256) and scene.has_human
+    frames = read_video(scene.video)
+    assert frames.shape == (16, 256, 256, 3)
+    g = read_gaussians_ply(scene.object_gaussians)
+    labels = np.load(root / "gt" / "part_labels.npy")
+    assert labels.shape == (len(g),) and 0 < labels.sum() < len(g)
+    art = json.loads((root / "gt" / "articulation.json").read_text())
+    assert art["type"] == "revolute" and len(art["states"]) == 16
+    assert np.isclose(np.linalg.norm(art["axis"]), 1.0)
+    poses = np.load(root / "gt" / "part_poses.npy")
+    assert poses.shape == (16, 4, 4) and np.allclose(poses[0], np.eye(4))
+    human = np.load(root / "gt" / "human.npz")
+    assert human["vertices"].shape[:2] == (16, 13718)
+    assert human["joints"].shape[0] == 16 and len(human["joint_names"]) == human["joints"].shape[1]
+    assert np.load(root / "gt" / "contacts.npy").shape == (16, 2)
+
+
+def test_asset_carries_no_part_labels(small_scene):
+    from plyfile import PlyData
+
+    names = PlyData.read(str(small_scene.root / "object" / "gaussians.ply"))["vertex"].data.dtype.names
+    assert not any("label" in n or "part" in n for n in names)
+
+
+def test_texture_is_not_flat(small_scene):
+    """Flow needs texture: the object region has strong local gradients."""
+    frames = read_video(small_scene.root / "video.mp4")
+    mask = read_mask_png(small_scene.root / "gt" / "masks" / "object" / "00000.png")
+    gray = frames[0].astype(np.float32).mean(-1)
+    gx = np.abs(np.diff(gray, axis=1))[mask[:, 1:] & mask[:, :-1]]
+    assert np.percentile(gx, 75) > 2.0
+
+
+def test_moving_gaussians_land_in_part_mask(small_scene):
+    assert part_mask_consistency(small_scene.root) >= 0.95
+
+
+def test_hand_on_handle_and_no_penetration(small_scene):
+    contact, depth = contact_and_penetration(small_scene.root)
+    assert contact <= 0.02, f"hand {contact * 100:.1f} cm from the handle"
+    assert depth <= 0.01, f"body vertex {depth * 100:.1f} cm inside the object"
+
+
+def test_mediapipe_detects_the_person(small_scene):
+    from arthoi.perception.pose import pose_detection_rate
+
+    rate, _ = pose_detection_rate(read_video(small_scene.root / "video.mp4"))
+    assert rate >= 0.9
+
+
+def test_scene_loads_without_gt(small_scene, tmp_path):
+    copy = tmp_path / "nogt"
+    shutil.copytree(small_scene.root, copy)
+    shutil.rmtree(copy / "gt")
+    assert load_scene(copy).prompt == "Open the cabinet."
+
+
+def test_bad_scene_errors_name_the_file(small_scene, tmp_path):
+    copy = tmp_path / "bad"
+    shutil.copytree(small_scene.root, copy, ignore=shutil.ignore_patterns("gt"))
+    raw = json.loads((copy / "scene.json").read_text())
+    raw["camera"]["K"] = [[1, 0], [0, 1]]
+    (copy / "scene.json").write_text(json.dumps(raw))
+    with pytest.raises(SceneError, match=r"scene.json: camera.K must be 3x3"):
+        load_scene(copy)
+    (copy / "scene.json").write_text("{not json")
+    with pytest.raises(SceneError, match="invalid JSON"):
+        load_scene(copy)
+    raw["camera"]["K"] = [[200, 0, 128], [0, 200, 128], [0, 0, 1]]
+    raw["image_size"] = [320, 256]
+    (copy / "scene.json").write_text(json.dumps(raw))
+    with pytest.raises(SceneError, match="video.mp4: video is 256x256 but scene.json"):
+        load_scene(copy)
+
+
+def test_cli_unknown_prompt_is_one_line_error(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "arthoi", "generate", "--prompt", "Open the piano",
+                        "--out", str(tmp_path / "x")], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "names no supported object" in r.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_import_is_light():
+    code = ("import sys, arthoi, arthoi.scene, arthoi.cli; "
+            "heavy = [m for m in ('anny', 'mediapipe', 'pyrender', 'gsplat', 'warp') "
+            "if m in sys.modules]; print(heavy)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == "[]"
+
+
+def test_cli_generate_end_to_end(tmp_path):
+    out = tmp_path / "scene"
+    r = subprocess.run([sys.executable, "-m", "arthoi", "generate", "--prompt",
+                        "Pull open the drawer", "--frames", "8", "--size", "128", "--seed", "2",
+                        "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "scene written to" in r.stdout
+    scene = load_scene(out)
+    assert scene.image_size == (128, 128)
+    assert json.loads((out / "scene.json").read_text())["generator"]["category"] == "drawer"
