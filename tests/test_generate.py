@@ -55,9 +55,11 @@ def test_moving_gaussians_land_in_part_mask(small_scene):
     assert part_mask_consistency(small_scene.root) >= 0.95
 
 
-def test_hand_on_handle_and_no_penetration(small_scene):
-    contact, depth = contact_and_penetration(small_scene.root)
-    assert contact <= 0.02, f"hand {contact * 100:.1f} cm from the handle"
+def test_hand_drives_the_part_and_no_penetration(small_scene):
+    contact, depth, undriven = contact_and_penetration(small_scene.root)
+    assert contact <= 0.02, f"hand {contact * 100:.1f} cm from the handle on a contact frame"
+    assert undriven == 0, f"the part moves in {undriven} frames with no hand on it"
+    assert np.load(small_scene.root / "gt" / "contacts.npy").any()
     assert depth <= 0.01, f"body vertex {depth * 100:.1f} cm inside the object"
 
 

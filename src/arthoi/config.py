@@ -26,7 +26,7 @@ class GenerateConfig:
     """Gradient steps of the whole-clip inverse kinematics."""
     max_attempts: int = 2
     """Attempts (with a smaller joint range each time); the best one is kept."""
-    max_reach_m: float = 0.6
+    max_reach_m: float = 0.56
     """Farthest shoulder-to-handle distance the script asks of a 1.7 m person (arm plus lean;
     scaled by stature). Joint ranges the person cannot follow with planted feet shrink."""
     strict: bool = False

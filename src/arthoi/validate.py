@@ -47,10 +47,11 @@ def _primitives(scene_dir: Path):
                       r["role"]) for r in raw]
 
 
-def contact_and_penetration(scene_dir: str | Path) -> tuple[float, float]:
-    """(largest distance (m) from the closest vertex of a holding hand to the handle over the
-    contact frames, deepest body vertex inside the object (m, >= 0) over all frames), from
-    gt/human.npz, gt/contacts.npy, gt/part_poses.npy and the exact solid."""
+def contact_and_penetration(scene_dir: str | Path) -> tuple[float, float, int]:
+    """Measured from gt/human.npz, gt/contacts.npy, gt/part_poses.npy and the exact solid:
+    (largest distance (m) from the closest vertex of a holding hand to the handle over the
+    labelled contact frames, deepest body vertex inside the object (m, >= 0) over all frames,
+    number of frames where the part moves with no hand labelled in contact)."""
     from arthoi.priors.procedural.primitives import sdf_numpy
 
     scene_dir = Path(scene_dir)
@@ -63,6 +64,13 @@ def contact_and_penetration(scene_dir: str | Path) -> tuple[float, float]:
     from arthoi.priors.procedural.generator import _body_model
 
     body = _body_model(str(human["model"]))
+    art = json.loads((scene_dir / "gt" / "articulation.json").read_text())
+    states = np.asarray(art["states"])
+    step = np.abs(np.diff(states)) > 1e-3
+    moving = np.zeros(len(states), bool)
+    moving[1:] |= step
+    moving[:-1] |= step
+    undriven = int((moving & ~contacts.any(1)).sum())
     worst_contact, worst_pen = 0.0, 0.0
     for t in range(len(verts)):
         worst_pen = max(worst_pen, float(-sdf_numpy(prims, verts[t], poses[t]).min()))
@@ -70,17 +78,18 @@ def contact_and_penetration(scene_dir: str | Path) -> tuple[float, float]:
             if contacts[t, k]:
                 d = sdf_numpy(handles, verts[t, body.hand_vertex_ids(side)], poses[t]).min()
                 worst_contact = max(worst_contact, float(d))
-    return worst_contact, max(worst_pen, 0.0)
+    return worst_contact, max(worst_pen, 0.0), undriven
 
 
 def check_ground_truth(scene_dir: str | Path) -> dict:
     """Measured consistency figures of a generated scene (see docs/formats.md)."""
     scene_dir = Path(scene_dir)
     frac = part_mask_consistency(scene_dir)
-    contact, pen = contact_and_penetration(scene_dir)
+    contact, pen, undriven = contact_and_penetration(scene_dir)
     return {
         "part_mask_inside": frac,
         "max_hand_handle_distance_m": contact,
         "max_penetration_m": pen,
-        "ok": bool(frac >= 0.95 and contact <= 0.02 and pen <= 0.01),
+        "undriven_frames": undriven,
+        "ok": bool(frac >= 0.95 and contact <= 0.02 and pen <= 0.01 and undriven == 0),
     }

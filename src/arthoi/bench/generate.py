@@ -41,7 +41,8 @@ def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=
     rows = []
     cfg = GenerateConfig(frames=frames, size=size)
     header = (f"{'category':16s} {'seed':>4s} {'time s':>7s} {'pose det %':>10s} "
-              f"{'part-mask %':>11s} {'hand-handle cm':>14s} {'penetr. cm':>10s} {'ok':>3s}")
+              f"{'part-mask %':>11s} {'hand-handle cm':>14s} {'undriven':>8s} {'penetr. cm':>10s} "
+              f"{'ok':>3s}")
     print(header)
     print("-" * len(header))
     with tempfile.TemporaryDirectory() as tmp:
@@ -63,7 +64,7 @@ def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=
                     shutil.copy(out / "contact_sheet.png", Path(sheets_dir) / f"{cat}_{seed}.png")
                 print(f"{cat:16s} {seed:4d} {dt:7.1f} {100 * rate:10.1f} "
                       f"{100 * gt['part_mask_inside']:11.1f} "
-                      f"{100 * gt['max_hand_handle_distance_m']:14.2f} "
+                      f"{100 * gt['max_hand_handle_distance_m']:14.2f} {gt['undriven_frames']:8d} "
                       f"{100 * gt['max_penetration_m']:10.2f} {'yes' if gt['ok'] else 'no':>3s}",
                       flush=True)
     secs = np.array([r["seconds"] for r in rows])

@@ -46,9 +46,13 @@ def plan_timeline(obj: ProceduralObject, action: str, frames: int,
     t_grasp = int(round(frames * rng.uniform(0.26, 0.32)))
     release = bool(rng.random() < 0.5)
     t_release = int(round(frames * rng.uniform(0.74, 0.8))) if release else frames - 1
-    t_end_motion = t_release if release else int(round(frames * rng.uniform(0.8, 0.92)))
+    # The hand settles on the handle before it pulls, and holds still before it lets go.
+    settle = max(2, int(round(0.05 * frames)))
+    t_end_motion = (t_release - settle if release
+                    else int(round(frames * rng.uniform(0.8, 0.92))))
+    t_start_motion = t_grasp + settle
     t = np.arange(frames)
-    tau = (t - t_grasp) / max(t_end_motion - t_grasp, 1)
+    tau = (t - t_start_motion) / max(t_end_motion - t_start_motion, 1)
     states = start + (end - start) * min_jerk(tau)
     contact = (t >= t_grasp) & (t <= t_release)
     return Timeline(states, contact, t_reach, t_grasp, t_release, release)
@@ -74,13 +78,13 @@ class BodyRig:
     twist: dict[str, np.ndarray]  # joint -> forearm axis
     palm_ids: dict[str, np.ndarray]  # side -> vertex ids on the palm skin
     sole_ids: np.ndarray  # vertices on the soles
-    collide_ids: np.ndarray  # vertex subset used for collision
+    body_sample_ids: np.ndarray  # vertex subset of the whole body used for collision
+    arm_ids: dict[str, np.ndarray]  # side -> every forearm and hand vertex
     hand_ids: dict[str, np.ndarray]
     grip_ids: np.ndarray  # finger and palm vertices: they may wrap the handle
     relaxed: dict[str, np.ndarray]  # joint -> axis-angle of the relaxed standing pose
     floor_height: float  # root height that puts the soles on the floor
     shoulder_offset: dict[str, np.ndarray]  # side -> shoulder position relative to the root
-    finger_curl: dict[str, list[tuple[str, np.ndarray]]]  # side -> (joint, flexion axis)
     stature: float = 1.0  # body height / 1.7 m
 
 
@@ -92,7 +96,7 @@ def build_rig(body: BodyModel, shape: torch.Tensor) -> BodyRig:
     J = out.joints[0].detach().numpy().astype(np.float64)
     idx = body.joint_index
     fwd, back = np.array([0.0, -1.0, 0.0]), np.array([0.0, 1.0, 0.0])
-    hinge, twist, palm, hands, curl, shoulder = {}, {}, {}, {}, {}, {}
+    hinge, twist, palm, hands, shoulder = {}, {}, {}, {}, {}
     relaxed = {}
     for side, s, sgn in (("left", "L", 1.0), ("right", "R", -1.0)):
         e, w = J[idx(f"lowerarm01.{s}")], J[idx(f"wrist.{s}")]
@@ -108,7 +112,7 @@ def build_rig(body: BodyModel, shape: torch.Tensor) -> BodyRig:
         k3, k2, k5 = J[idx(f"finger3-1.{s}")], J[idx(f"finger2-1.{s}")], J[idx(f"finger5-1.{s}")]
         f = (k3 - w) / np.linalg.norm(k3 - w)
         n = np.cross(f, k2 - k5)
-        n = sgn * n / np.linalg.norm(n)  # the fingers curl towards the palm side
+        n = sgn * n / np.linalg.norm(n)  # fingers bend towards this side (the palm)
         hv = body.hand_vertex_ids(side)
         hands[side] = hv
         c = w + 0.6 * (k3 - w)
@@ -117,16 +121,6 @@ def build_rig(body: BodyModel, shape: torch.Tensor) -> BodyRig:
         cand = hv[lateral < 0.025]
         depth = (V[cand] - c) @ n
         palm[side] = cand[np.argsort(-depth)[:12]]
-        chains = []
-        for fi in range(1, 6):
-            for seg in range(1, 4):
-                jn = f"finger{fi}-{seg}.{s}"
-                nxt = f"finger{fi}-{seg + 1}.{s}" if seg < 3 else None
-                d = (J[idx(nxt)] - J[idx(jn)]) if nxt else (J[idx(jn)] - J[idx(f"finger{fi}-{seg - 1}.{s}")])
-                d /= np.linalg.norm(d)
-                ax = np.cross(d, n)
-                chains.append((jn, ax / np.linalg.norm(ax)))
-        curl[side] = chains
         # Relaxed arms: from Anny's A-pose, bring each upper arm down beside the body.
         up = J[idx(f"upperarm01.{s}")]
         arm_dir = (e - up) / np.linalg.norm(e - up)
@@ -144,16 +138,19 @@ def build_rig(body: BodyModel, shape: torch.Tensor) -> BodyRig:
     all_ids = np.arange(body.num_vertices)
     # Collision vertices: a sample of the body, and every vertex of the forearms and hands
     # (they work next to the object's surfaces).
-    arm_joints = [j for j, n in enumerate(body.joint_names)
-                  if n.startswith(("lowerarm", "wrist", "finger", "metacarpal"))]
-    arms = np.nonzero(np.isin(body.vertex_joint(), arm_joints))[0]
-    collide = np.unique(np.concatenate([
-        rng.choice(all_ids, size=min(2500, len(all_ids)), replace=False), arms]))
+    arms = {}
+    for side, s in (("left", "L"), ("right", "R")):
+        arm_joints = [j for j, n in enumerate(body.joint_names) if n.endswith(f".{s}")
+                      and n.startswith(("lowerarm", "wrist", "finger", "metacarpal"))]
+        arms[side] = np.nonzero(np.isin(body.vertex_joint(), arm_joints))[0]
+    collide = np.sort(rng.choice(all_ids, size=min(2500, len(all_ids)), replace=False))
+    # The fingers wrap the bar; the thumb stays on the near side and collides like the body.
     grip_joints = [j for j, n in enumerate(body.joint_names)
-                   if n.startswith(("finger", "metacarpal"))]
+                   if n.startswith(("finger", "metacarpal")) and not n.startswith(
+                       ("finger1-", "metacarpal1"))]
     grip = np.nonzero(np.isin(body.vertex_joint(), grip_joints))[0]
-    return BodyRig(hinge, twist, palm, np.concatenate(soles), collide, hands, grip, relaxed,
-                   float(-V[:, 2].min() - J[0, 2]), shoulder, curl,
+    return BodyRig(hinge, twist, palm, np.concatenate(soles), collide, arms, hands, grip, relaxed,
+                   float(-V[:, 2].min() - J[0, 2]), shoulder,
                    float((V[:, 2].max() - V[:, 2].min()) / 1.7))
 
 
@@ -288,7 +285,7 @@ class MotionSolver:
         self.free_fraction = 0.5
         self.debug = {}
 
-    def _assemble(self, v: dict[str, torch.Tensor], T: int, curl: torch.Tensor) -> BodyParams:
+    def _assemble(self, v: dict[str, torch.Tensor], T: int) -> BodyParams:
         body = self.body
         J = len(self.names)
         pose = torch.zeros(T, J - 1, 3)
@@ -300,11 +297,6 @@ class MotionSolver:
             cols.append((self.names.index(name) - 1, ang[:, None] * torch.tensor(axis, dtype=torch.float32)))
         for name, axis in self.rig.twist.items():
             cols.append((self.names.index(name) - 1, v[name][:, None] * torch.tensor(axis, dtype=torch.float32)))
-        for side, chain in self.rig.finger_curl.items():
-            for jn, axis in chain:
-                amount = 0.1 if jn.startswith("finger1") else 0.18
-                cols.append((self.names.index(jn) - 1,
-                             (curl[side] * amount)[:, None] * torch.tensor(axis, dtype=torch.float32)))
         index = torch.tensor([c[0] for c in cols])
         values = torch.stack([c[1] for c in cols], dim=1)
         pose = pose.index_copy(1, index, values)
@@ -331,30 +323,26 @@ class MotionSolver:
             v[name] = torch.zeros(T)
         for k in v:
             v[k].requires_grad_(True)
-        curl_np = {}
-        for side in ("left", "right"):
-            c = np.zeros(T)
-            active = any(g.side == side for g in self.obj.grasps)
-            if active:
-                ramp = np.clip((np.arange(T) - (tl.t_grasp - 3)) / 3.0, 0, 1)
-                if tl.release:
-                    ramp = np.minimum(ramp, np.clip((tl.t_release + 3 - np.arange(T)) / 3.0, 0, 1))
-                c = ramp
-            curl_np[side] = c
-        curl = {k: torch.tensor(c, dtype=torch.float32) for k, c in curl_np.items()}
 
-        ids = torch.tensor(np.concatenate([rig.collide_ids, rig.sole_ids, rig.palm_ids["left"],
-                                           rig.palm_ids["right"]]))
-        n_col, n_sole = len(rig.collide_ids), len(rig.sole_ids)
-        # Fingers and palms may touch the handle: a thinner safety margin than the body.
-        is_hand = np.isin(rig.collide_ids, rig.grip_ids)
-        hand_t = torch.tensor(is_hand)
-        n_palm = len(rig.palm_ids["left"])
+        active_sides = {g.side for g in self.obj.grasps}
+        n_sole, n_palm = len(rig.sole_ids), len(rig.palm_ids["left"])
+
+        def vertex_set(collide_ids: np.ndarray) -> dict:
+            """Skinned vertices: [collision set, soles, left palm, right palm]. Fingers and
+            palms may touch the handle: they get a thinner margin than the rest of the body."""
+            ids = torch.tensor(np.concatenate([collide_ids, rig.sole_ids, rig.palm_ids["left"],
+                                               rig.palm_ids["right"]]))
+            return {"ids": ids, "n_col": len(collide_ids),
+                    "hand_t": torch.tensor(np.isin(collide_ids, rig.grip_ids))}
+
+        # Collision vertices: the body sample plus every vertex of the working forearms and hands.
+        cur = vertex_set(np.unique(np.concatenate(
+            [rig.body_sample_ids] + [rig.arm_ids[s] for s in sorted(active_sides)])))
+        ids, n_col = cur["ids"], cur["n_col"]
 
         # Rest palm positions (relaxed pose, at the placement) and the planted soles.
         with torch.no_grad():
-            p0 = self._assemble({k: x[:1] for k, x in v.items()}, 1,
-                                {k: c[:1] * 0 for k, c in curl.items()})
+            p0 = self._assemble({k: x[:1] for k, x in v.items()}, 1)
             out0 = self.body.forward(p0, vertex_ids=ids)
             verts0 = out0.vertices[0].numpy()
         sole0 = torch.tensor(verts0[n_col:n_col + n_sole])
@@ -379,7 +367,8 @@ class MotionSolver:
         idx = self.names.index
         def closure():
             opt.zero_grad()
-            params = self._assemble(v, T, curl)
+            ids, n_col, hand_t = cur["ids"], cur["n_col"], cur["hand_t"]
+            params = self._assemble(v, T)
             out = self.body.forward(params, vertex_ids=ids)
             verts = out.vertices
             loss = 0.0
@@ -454,8 +443,9 @@ class MotionSolver:
             return loss
 
         def palm_errors() -> np.ndarray:
+            ids, n_col = cur["ids"], cur["n_col"]
             with torch.no_grad():
-                out = self.body.forward(self._assemble(v, T, curl), vertex_ids=ids)
+                out = self.body.forward(self._assemble(v, T), vertex_ids=ids)
             err = np.zeros(T)
             for side in active_sides:
                 pos, *_ = tgt[side]
@@ -499,7 +489,8 @@ class MotionSolver:
 
         err = palm_errors()
         with torch.no_grad():
-            params = self._assemble(v, T, curl)
-            out = self.body.forward(params, vertex_ids=ids)
-            dmin = self.sdf(out.vertices[:, :n_col], part_poses[:, None]).min(1).values.numpy()
+            params = self._assemble(v, T)
+            out = self.body.forward(params, vertex_ids=cur["ids"])
+            dmin = self.sdf(out.vertices[:, :cur["n_col"]],
+                            part_poses[:, None]).min(1).values.numpy()
         return SolveResult(params.detach(), err, dmin)

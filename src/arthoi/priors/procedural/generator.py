@@ -144,6 +144,16 @@ def _lights(rng: np.random.Generator) -> tuple[list[Light], float]:
     return [key, fill], float(rng.uniform(0.3, 0.42))
 
 
+def _moving_frames(obj, states: np.ndarray, eps: float = 1e-3) -> np.ndarray:
+    """[T] bool: frames where the part moves (state change from the previous or to the next
+    frame above ``eps`` rad or m)."""
+    d = np.abs(np.diff(states))
+    out = np.zeros(len(states), bool)
+    out[1:] |= d > eps
+    out[:-1] |= d > eps
+    return out
+
+
 def _max_penetration(obj, states, vertices) -> float:
     """Depth (m, >= 0) of the deepest body vertex inside the object over the clip."""
     worst = 0.0
@@ -214,26 +224,32 @@ def generate_scene(prompt: str, out: Path, category: str | None = None, seed: in
         vertices = posed.vertices.numpy().astype(np.float32)
         grasp_d = _hand_handle_distance(obj, tl.states, vertices, hand_ids,
                                         [g.side for g in obj.grasps], tl.contact)
+        # Ground-truth contact is the hand touching the handle; the part may only move while
+        # it is touched (the scripted hold begins and ends at rest, so arrival frames count).
+        touching = tl.contact & (np.nan_to_num(grasp_d, nan=np.inf) <= cfg.contact_tolerance_m)
+        moving = _moving_frames(obj, tl.states)
+        driven = grasp_d.copy()
+        driven[~moving] = np.nan
         depth = _max_penetration(obj, tl.states, vertices)
-        score = max(np.nanmax(grasp_d) / cfg.contact_tolerance_m,
+        score = max(np.nanmax(np.nan_to_num(driven, nan=0.0)) / cfg.contact_tolerance_m,
                     depth / cfg.penetration_tolerance_m)
         if best is None or score < best[0]:
-            best = (score, tl, result, posed, vertices, grasp_d, depth, obj.limits)
+            best = (score, tl, result, posed, vertices, driven, depth, obj.limits, touching)
         if score <= 1.0:
             break
         # Shrink the joint range and try again: the person could not follow the whole arc.
         lo, hi = obj.limits
         obj.limits = (lo, lo + 0.85 * (hi - lo))
-    score, tl, result, posed, vertices, grasp_d, depth, obj.limits = best
+    score, tl, result, posed, vertices, grasp_d, depth, obj.limits, touching = best
     quality = {"ok": bool(score <= 1.0),
-               "max_hand_handle_distance_m": float(np.nanmax(grasp_d)),
+               "max_hand_handle_distance_m": float(np.nanmax(np.nan_to_num(grasp_d, nan=0.0))),
                "max_penetration_m": float(depth),
                "contact_tolerance_m": cfg.contact_tolerance_m,
                "penetration_tolerance_m": cfg.penetration_tolerance_m}
     if not quality["ok"] and cfg.strict:
         raise GenerationError(
             f"{category} seed {seed}: no valid motion after {cfg.max_attempts} attempts "
-            f"(hand {np.nanmax(grasp_d) * 100:.1f} cm from the handle, "
+            f"(hand {np.nanmax(np.nan_to_num(grasp_d, nan=0.0)) * 100:.1f} cm from the handle, "
             f"deepest vertex {depth * 100:.1f} cm inside the object)")
     timings["motion"] = time.perf_counter() - t1
     joints = posed.joints.numpy().astype(np.float32)
@@ -287,7 +303,7 @@ def generate_scene(prompt: str, out: Path, category: str | None = None, seed: in
 
     contacts = np.zeros((T, 2), bool)
     for g in obj.grasps:
-        contacts[:, 0 if g.side == "left" else 1] |= tl.contact
+        contacts[:, 0 if g.side == "left" else 1] |= touching
 
     t4 = time.perf_counter()
     with atomic_dir(out) as tmp:

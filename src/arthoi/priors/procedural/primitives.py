@@ -201,7 +201,7 @@ class Collider:
         self.dtype = dtype
 
     def near_pairs(self, x: torch.Tensor, part_poses: torch.Tensor, radius: float,
-                   skip: list[bool] | None = None):
+                   skip: list[bool] | None = None, max_pairs: int = 20000):
         """For each primitive, the (t, v) indices of points x [T, V, 3] within ``radius`` of
         its surface (or inside it) at each frame's state (part_poses [T, 4, 4]). A bounding
         sphere test first discards primitives no point comes near."""
@@ -230,8 +230,10 @@ class Collider:
                     xl = (inv[:, :3, :3] @ pts[..., None])[..., 0] + inv[:, :3, 3]
                 else:
                     xl = pts @ inv[:3, :3].T + inv[:3, 3]
-                keep = local_sdf(p.kind, self.sizes[i], xl) < radius
-                pairs.append((t[keep], v[keep]) if keep.any() else None)
+                keep = torch.nonzero(local_sdf(p.kind, self.sizes[i], xl) < radius)[:, 0]
+                if len(keep) > max_pairs:  # bound the cost when a body sweeps through a part
+                    keep = keep[torch.randperm(len(keep))[:max_pairs]]
+                pairs.append((t[keep], v[keep]) if len(keep) else None)
         return pairs
 
     def penalty(self, x: torch.Tensor, part_poses: torch.Tensor, pairs, margin: float):
