@@ -26,7 +26,7 @@ class GenerateConfig:
     """Gradient steps of the whole-clip inverse kinematics."""
     max_attempts: int = 2
     """Attempts (with a smaller joint range each time); the best one is kept."""
-    max_reach_m: float = 0.56
+    max_reach_m: float = 0.52
     """Farthest shoulder-to-handle distance the script asks of a 1.7 m person (arm plus lean;
     scaled by stature). Joint ranges the person cannot follow with planted feet shrink."""
     strict: bool = False
@@ -51,10 +51,344 @@ class GenerateConfig:
 
 
 @dataclass
+class TrackConfig:
+    """Long point tracks (``arthoi.perception.tracks``)."""
+
+    backend: str = "opencv"
+    """"opencv" (weight-free default) or "cotracker" (import precomputed output)."""
+    cotracker_path: str | None = None
+    """Precomputed CoTracker output (.npz/.npy/.pt) used when ``backend`` is "cotracker"."""
+    grid_step: int = 4
+    """Pixels between grid seeds when no queries are given (a 256² frame holds 3600 grid
+    points; an object covering a sixth of it gets ~600)."""
+    min_texture: float = 0.3
+    """Grid seeds whose template's RMS grey-level gradient in its weakest direction (grey
+    levels per pixel, after ``smooth_sigma``) is below this are dropped: flat patches cannot
+    be followed or verified."""
+    smooth_sigma: float = 1.0
+    """Gaussian blur (px) of the grey images before template refinement (stable gradients)."""
+    lk_window: int = 15
+    """Side (px, odd) of the frame-to-frame pyramidal Lucas–Kanade window."""
+    lk_levels: int = 3
+    """Pyramid levels of the frame-to-frame Lucas–Kanade (motion up to ~2^levels · window/2)."""
+    fb_threshold_px: float = 1.0
+    """Largest forward–backward error of a frame-to-frame step; beyond it the track is lost
+    (occlusion or a tracking failure) until re-acquired."""
+    template_radius: int = 5
+    """Half side (px) of the appearance template (from the seeding frame, re-taken as the
+    surface turns) every step is refined against."""
+    refine_iterations: int = 8
+    """Gauss–Newton iterations of the affine template refinement per frame."""
+    refine_damping: float = 1e-2
+    """Levenberg damping of the refinement, relative to the Hessian's trace (stabilises flat or
+    one-dimensional texture)."""
+    refine_shape_prior: float = 0.1
+    """Weight (relative to the Hessian's scale) holding the template's affine shape near its
+    prediction from the previous frame or the neighbours: one-dimensional texture (wood grain)
+    leaves it otherwise free to wander."""
+    max_refine_shift_px: float = 2.0
+    """Largest move of the refinement away from its starting point; more means it locked on to
+    something else, and the frame is rejected."""
+    ncc_min: float = 0.85
+    """Smallest normalised cross-correlation between the warped template and the frame for the
+    point to count as visible (below: occluded, e.g. by the arm)."""
+    centre_radius: int = 2
+    """Half side (px) of the template's centre, which must match on its own too."""
+    centre_ncc_min: float = 0.5
+    """Smallest NCC of the template's centre: a flat occluder over the point itself adds no
+    variance and barely lowers the whole-window NCC, but leaves the centre unmatched."""
+    reacquire: bool = True
+    """Search for lost tracks around their predicted position on every later frame."""
+    search_radius_px: int = 8
+    """Half side (px) of the re-acquisition search window around the predicted position."""
+    search_growth_px: float = 0.5
+    """For a lost track with no visible neighbour (predicted by dense flow), the search radius
+    grows by this many pixels per frame since it was last seen..."""
+    search_radius_max_px: int = 16
+    """...up to this radius."""
+    search_prior: float = 0.1
+    """NCC handicap of a search position at ``search_radius_px`` from the prediction (growing
+    with squared distance): among similar matches the nearest wins."""
+    reacquire_ncc_min: float = 0.9
+    """Smallest template-matching score that re-acquires a lost track (stricter than
+    ``ncc_min``: a wrong match is worse than a missed one)."""
+    neighbours: int = 8
+    """Neighbour tracks (seeded on the same frame) that predict a lost track's position and
+    check a visible one's coherence."""
+    neighbour_radius_px: float = 16.0
+    """Farthest neighbour on the query frame (pixels)."""
+    coherence_px: float = 1.5
+    """A neighbour agrees with a track when its prediction is within this many pixels."""
+    coherence_min_agree: int = 2
+    """A visible track with at least this many visible neighbours needs this many of them to
+    agree; fewer, and it has slid off its surface (onto the hand, or the background at an
+    edge) and is marked not visible."""
+    max_affine_stretch: float = 3.0
+    """Largest singular value ratio (and 1/smallest) of a template's affine warp; beyond it
+    the patch is too foreshortened to verify and counts as not visible."""
+    max_shape_change: float = 0.2
+    """Largest change of the template's affine warp in one refinement (spectral norm of
+    A_new A_start^-1 - I) that is accepted."""
+    reanchor_stretch: float = 1.3
+    """When a track's template warp stretches beyond this (largest singular value or its
+    inverse), the template is re-taken on the current frame (the surface has turned)."""
+    reanchor_ncc_min: float = 0.9
+    """Smallest NCC of the current match for re-taking the template there."""
+    reseed_every: int = 8
+    """On grid runs, every this many frames, seed new tracks (tracked forward and backward) in
+    grid cells of the tracked region left without a visible track; 0 disables."""
+
+    def validate(self) -> None:
+        if self.backend not in ("opencv", "cotracker"):
+            raise ArthoiError(f"tracks.backend must be 'opencv' or 'cotracker', "
+                              f"got {self.backend!r}")
+        if self.backend == "cotracker" and not self.cotracker_path:
+            raise ArthoiError("tracks.backend 'cotracker' needs tracks.cotracker_path "
+                              "(a local file)")
+        if self.grid_step < 1:
+            raise ArthoiError(f"tracks.grid_step must be >= 1 pixel, got {self.grid_step}")
+        if self.lk_window < 5 or self.lk_window % 2 == 0:
+            raise ArthoiError(f"tracks.lk_window must be odd and >= 5, got {self.lk_window}")
+        if not 0 <= self.lk_levels <= 6:
+            raise ArthoiError(f"tracks.lk_levels must be in 0..6, got {self.lk_levels}")
+        if self.template_radius < 2:
+            raise ArthoiError(f"tracks.template_radius must be >= 2, got {self.template_radius}")
+        if not 1 <= self.centre_radius <= self.template_radius:
+            raise ArthoiError("tracks.centre_radius must be in 1..template_radius")
+        if self.refine_iterations < 1:
+            raise ArthoiError("tracks.refine_iterations must be >= 1")
+        if self.fb_threshold_px <= 0 or self.max_refine_shift_px <= 0:
+            raise ArthoiError("tracks.fb_threshold_px and max_refine_shift_px must be > 0")
+        if not all(-1 <= v <= 1 for v in (self.ncc_min, self.reacquire_ncc_min,
+                                          self.centre_ncc_min, self.reanchor_ncc_min)):
+            raise ArthoiError("tracks NCC thresholds must be in [-1, 1]")
+        if self.search_radius_px < 1 or self.neighbours < 1 or self.coherence_min_agree < 1:
+            raise ArthoiError("tracks.search_radius_px, neighbours and coherence_min_agree "
+                              "must be >= 1")
+        if self.search_growth_px < 0 or self.search_radius_max_px < self.search_radius_px:
+            raise ArthoiError("tracks.search_growth_px must be >= 0 and search_radius_max_px "
+                              ">= search_radius_px")
+        if self.search_prior < 0:
+            raise ArthoiError("tracks.search_prior must be >= 0")
+        if self.neighbour_radius_px <= 0 or self.coherence_px <= 0:
+            raise ArthoiError("tracks.neighbour_radius_px and coherence_px must be > 0")
+        if self.max_shape_change <= 0:
+            raise ArthoiError("tracks.max_shape_change must be > 0")
+        if not 1 < self.reanchor_stretch <= self.max_affine_stretch:
+            raise ArthoiError("tracks.reanchor_stretch must be in (1, max_affine_stretch]")
+        if self.reseed_every < 0:
+            raise ArthoiError("tracks.reseed_every must be >= 0 (0 disables re-seeding)")
+
+
+@dataclass
+class MaskConfig:
+    """Dense masks from point prompts and human masks (``arthoi.perception.masks``)."""
+
+    backend: str = "grabcut"
+    """"grabcut" (weight-free default), "sam" (needs ``sam_checkpoint``) or "folder" (needs
+    ``part_mask_folder``)."""
+    sam_checkpoint: str | None = None
+    """Path to a SAM/SAM2 checkpoint (never downloaded)."""
+    sam_model_type: str = "vit_h"
+    """SAM architecture ("vit_h", "vit_l", "vit_b": package ``segment_anything``) or a SAM2
+    config name ("sam2.1_hiera_l", "sam2_hiera_b+", ...: package ``sam2``)."""
+    sam_device: str = "auto"
+    """Torch device of the SAM model: "auto" (CUDA when available), "cpu" or "cuda"."""
+    sam_max_points: int = 24
+    """Most prompts of each label given to SAM (farthest-point subsampled): SAM's decoder is
+    trained on a handful of clicks and degrades with hundreds."""
+    part_mask_folder: str | None = None
+    """Folder of precomputed per-frame moving-part masks (backend "folder")."""
+
+    kde_sigma_scale: float = 1.0
+    """Width of the Gaussian kernel-density prior of positives vs negatives, in units of the
+    prompts' mean spacing (sqrt(region area / prompt count))."""
+    kde_sigma_min_px: float = 1.5
+    """Smallest kernel width (px), for very dense prompts."""
+    kde_sigma_max: float = 0.05
+    """Largest kernel width, as a fraction of the image diagonal, for very sparse prompts."""
+    kde_reach: float = 2.5
+    """Beyond this many kernel widths from every positive a pixel is probable background."""
+    seed_radius: float = 0.006
+    """Radius of the sure-label disk drawn at each prompt, as a fraction of the image diagonal
+    (~2 px at 256²); only prompts the density prior agrees with are drawn, so a stray track
+    cannot force a wrong label."""
+    grabcut_iterations: int = 4
+    """GrabCut colour-model / graph-cut iterations."""
+    crop_margin: float = 0.08
+    """GrabCut runs on the region's bounding box grown by this fraction of the image diagonal
+    (faster, and the background colour model sees the nearby background)."""
+    prior_weight: float = 0.5
+    """Weight of a given soft prior (previous mask, rendered silhouette) against the prompts'
+    density prior when setting GrabCut's probable labels."""
+    temporal_prior: bool = True
+    """``segment_video``: warp the previous frame's mask with optical flow and use it as prior."""
+    fill_holes: bool = True
+    """Fill holes enclosed by the mask (then clip to the region again)."""
+    negative_change_threshold: float = 3.0
+    """``segment_video`` keeps a negative prompt of frame t only where frame t still looks
+    like frame 0 around it (mean absolute colour difference, grey levels, below the larger of
+    this and ``negative_change_noise`` times the negatives' median difference): static tracks
+    near a hinge sit on the part, which changes as it turns. 0 disables. On the generated
+    (near-lossless) videos static points differ by < 3, hinge-side part points by 5-20."""
+    negative_change_noise: float = 3.0
+    """Noise-adaptive part of that threshold (most negatives are truly static, so their
+    median difference is the video's noise level: compression, flicker)."""
+    change_radius: int = 2
+    """Half side (px) of the window of that comparison."""
+
+    human_backend: str = "pose"
+    """"pose" (MediaPipe Pose segmentation), "selfie" (MediaPipe selfie segmentation), "both"
+    (their mean) or "folder" (needs ``human_mask_folder``)."""
+    human_mask_folder: str | None = None
+    """Folder of precomputed per-frame human masks (human_backend "folder")."""
+    human_threshold: float = 0.7
+    """Threshold of MediaPipe's soft segmentation. Its masks run wide (they fill the gap
+    between arm and body and swallow part of a held handle or drawer front): on the generated
+    scenes 0.7 beats 0.5 by ~0.01 IoU, and 0.8 loses it again."""
+    human_min_confidence: float = 0.5
+    """MediaPipe Pose detection and tracking confidence."""
+    human_min_area: float = 0.1
+    """Connected components smaller than this fraction of the largest one are dropped."""
+
+    def validate(self) -> None:
+        if self.backend not in ("grabcut", "sam", "folder"):
+            raise ArthoiError(f"masks.backend must be 'grabcut', 'sam' or 'folder', "
+                              f"got {self.backend!r}")
+        if self.backend == "sam" and not self.sam_checkpoint:
+            raise ArthoiError("masks.backend 'sam' needs masks.sam_checkpoint (a local path)")
+        if self.backend == "folder" and not self.part_mask_folder:
+            raise ArthoiError("masks.backend 'folder' needs masks.part_mask_folder")
+        if self.sam_device not in ("auto", "cpu", "cuda"):
+            raise ArthoiError(f"masks.sam_device must be 'auto', 'cpu' or 'cuda', "
+                              f"got {self.sam_device!r}")
+        if self.sam_max_points < 1:
+            raise ArthoiError("masks.sam_max_points must be at least 1")
+        if self.kde_sigma_scale <= 0 or self.kde_sigma_min_px <= 0 or self.kde_sigma_max <= 0:
+            raise ArthoiError("masks.kde_sigma_scale, kde_sigma_min_px and kde_sigma_max must "
+                              "be positive")
+        if self.kde_reach <= 0:
+            raise ArthoiError(f"masks.kde_reach must be positive, got {self.kde_reach}")
+        if not 0 <= self.seed_radius < 0.1:
+            raise ArthoiError(f"masks.seed_radius must be in [0, 0.1), got {self.seed_radius}")
+        if self.grabcut_iterations < 1:
+            raise ArthoiError("masks.grabcut_iterations must be at least 1")
+        if self.crop_margin < 0:
+            raise ArthoiError(f"masks.crop_margin must be >= 0, got {self.crop_margin}")
+        if not 0 <= self.prior_weight <= 1:
+            raise ArthoiError(f"masks.prior_weight must be in [0, 1], got {self.prior_weight}")
+        if min(self.negative_change_threshold, self.negative_change_noise,
+               self.change_radius) < 0:
+            raise ArthoiError("masks.negative_change_threshold, negative_change_noise and "
+                              "change_radius must be >= 0")
+        if self.human_backend not in ("pose", "selfie", "both", "folder"):
+            raise ArthoiError(f"masks.human_backend must be 'pose', 'selfie', 'both' or "
+                              f"'folder', got {self.human_backend!r}")
+        if self.human_backend == "folder" and not self.human_mask_folder:
+            raise ArthoiError("masks.human_backend 'folder' needs masks.human_mask_folder")
+        if not 0 < self.human_threshold < 1:
+            raise ArthoiError(f"masks.human_threshold must be in (0, 1), "
+                              f"got {self.human_threshold}")
+        if not 0 < self.human_min_confidence < 1:
+            raise ArthoiError("masks.human_min_confidence must be in (0, 1)")
+        if not 0 <= self.human_min_area <= 1:
+            raise ArthoiError(f"masks.human_min_area must be in [0, 1], got {self.human_min_area}")
+
+
+@dataclass
+class BodyFitConfig:
+    """The initial human motion: MediaPipe Pose fitted with the body model
+    (``arthoi.perception.body_fit``)."""
+
+    backend: str = "mediapipe"
+    """"mediapipe" (default) or "gvhmr" (import hmr4d_results.pt; needs SMPL-X files)."""
+    min_detection_confidence: float = 0.5
+    """MediaPipe Pose detection and tracking thresholds."""
+    min_landmark_confidence: float = 0.3
+    """Landmarks below this visibility x presence are ignored by the fit."""
+    interpolated_confidence: float = 0.2
+    """Weight factor of keypoints interpolated over frames without a detection."""
+    placement_window: int = 9
+    """Frames of the running median that smooths the initial per-frame placement (odd)."""
+    optimizer: str = "lbfgs"
+    """"lbfgs" (strong-Wolfe line search; converges in far fewer steps on this smooth
+    least-squares-like objective) or "adam"."""
+    iterations_global: int = 40
+    """Adam steps on root rotation and position only (the body stays relaxed)."""
+    iterations: int = 160
+    """Adam steps on everything (root, pose, shape), batched over the clip."""
+    learning_rate: float = 0.03
+    """Adam step size (radians / metres / shape logits); cosine-decayed to a tenth."""
+    robust_sigma: float = 0.03
+    """Scale of the Geman-McClure reprojection loss, as a fraction of the image height
+    (7.7 px at 256 px): errors well beyond it stop pulling."""
+    w_face: float = 0.3
+    """2D weight of the face landmarks (nose, eyes, ears, mouth) relative to the limbs."""
+    w_hand: float = 0.3
+    """2D weight of the hand landmarks (pinky, index, thumb)."""
+    w_bones: float = 1.0
+    """Weight of the bone directions against MediaPipe's 3D world landmarks."""
+    w_floor_penetration: float = 100.0
+    """Weight of landmarks below the floor (squared metres)."""
+    floor_contact: bool = True
+    """The person stands: the lowest foot landmark of each frame is pulled onto the floor."""
+    w_floor_contact: float = 20.0
+    """Weight of that contact (squared metres)."""
+    floor_softmin: float = 0.01
+    """Temperature (metres) of the soft minimum that picks the lowest foot landmark."""
+    fit_shape: bool = True
+    """Estimate one body shape for the clip (else the model's mean shape)."""
+    w_shape: float = 0.01
+    """Weight of the shape prior (Anny: phenotype values near 0.5; SMPL-X: betas near 0)."""
+    shape_sigma: float = 0.2
+    """Standard deviation of the Anny phenotype prior."""
+    w_pose: float = 0.01
+    """Weight of the relaxed-pose prior (per-joint stiffness is in body_fit's rig)."""
+    w_limits: float = 1.0
+    """Weight of the elbow/knee hinge limits (off-axis rotation, over- and back-bending)."""
+    w_foot_skate: float = 1000.0
+    """Weight of the horizontal sole velocity on frames where the sole is on the floor
+    (squared metres per frame): planted feet tie every frame's depth together."""
+    foot_contact_height: float = 0.02
+    """Height (metres) over which that weight fades (exp(-h / this))."""
+    w_velocity: float = 0.0
+    """Weight of landmark velocity (squared metres per frame)."""
+    w_acceleration: float = 50.0
+    """Weight of landmark acceleration (squared metres per frame squared)."""
+    num_threads: int = 1
+    """torch CPU threads during the fit (its tensors are small: one thread is fastest);
+    0 leaves torch's setting."""
+
+    def validate(self) -> None:
+        if self.backend not in ("mediapipe", "gvhmr"):
+            raise ArthoiError(f"body_fit.backend must be 'mediapipe' or 'gvhmr', "
+                              f"got {self.backend!r}")
+        if self.optimizer not in ("lbfgs", "adam"):
+            raise ArthoiError(f"body_fit.optimizer must be 'lbfgs' or 'adam', "
+                              f"got {self.optimizer!r}")
+        if self.placement_window < 1 or self.placement_window % 2 == 0:
+            raise ArthoiError(f"body_fit.placement_window must be a positive odd number, "
+                              f"got {self.placement_window}")
+        if self.iterations_global < 0 or self.iterations < 0:
+            raise ArthoiError("body_fit iterations must be non-negative")
+        if not 0.0 < self.robust_sigma < 1.0:
+            raise ArthoiError(f"body_fit.robust_sigma must be in (0, 1), got {self.robust_sigma}")
+        for name in ("min_detection_confidence", "min_landmark_confidence",
+                     "interpolated_confidence"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ArthoiError(f"body_fit.{name} must be in [0, 1]")
+        if self.learning_rate <= 0 or self.floor_softmin <= 0 or self.shape_sigma <= 0:
+            raise ArthoiError("body_fit.learning_rate, floor_softmin and shape_sigma must be > 0")
+
+
+@dataclass
 class Config:
     """The whole run configuration."""
 
     generate: GenerateConfig = field(default_factory=GenerateConfig)
+    tracks: TrackConfig = field(default_factory=TrackConfig)
+    masks: MaskConfig = field(default_factory=MaskConfig)
+    body_fit: BodyFitConfig = field(default_factory=BodyFitConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -15,7 +15,7 @@ from arthoi.scene.gaussians import read_gaussians_ply
 from arthoi.scene.video import read_depth_png, read_mask_png
 
 
-def part_mask_consistency(scene_dir: Path, depth_tol: float = 0.02) -> float:
+def part_mask_consistency(scene_dir: Path, depth_tol: float = 0.006) -> float:
     """Fraction of (frame, visible moving-part Gaussian) pairs whose centre, moved by the gt
     part pose and projected, lands inside the gt part mask. A Gaussian counts as visible where
     its camera depth is within ``depth_tol`` of the rendered depth (nothing in front of it)."""
@@ -28,7 +28,7 @@ def part_mask_consistency(scene_dir: Path, depth_tol: float = 0.02) -> float:
     for t in range(len(poses)):
         xt = x0 @ poses[t, :3, :3].T + poses[t, :3, 3]
         uv, z = scene.camera.project(xt)
-        u, v = np.round(uv[:, 0] - 0.5).astype(int), np.round(uv[:, 1] - 0.5).astype(int)
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)  # OpenCV pixels
         ok = (u >= 0) & (v >= 0) & (u < scene.camera.width) & (v < scene.camera.height) & (z > 0)
         depth = read_depth_png(scene.root / "gt" / "depth" / f"{t:05d}.png")
         mask = read_mask_png(scene.root / "gt" / "masks" / "part" / f"{t:05d}.png")

@@ -8,7 +8,7 @@ part moves, while the feet stay planted and no body vertex enters the object.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import roma
@@ -16,7 +16,7 @@ import torch
 
 from arthoi.body.base import BodyModel, BodyParams
 from arthoi.priors.procedural.assets import ProceduralObject
-from arthoi.priors.procedural.primitives import Collider, TorchSDF
+from arthoi.priors.procedural.primitives import Collider, Primitive, TorchSDF
 
 
 def min_jerk(tau: np.ndarray) -> np.ndarray:
@@ -56,6 +56,60 @@ def plan_timeline(obj: ProceduralObject, action: str, frames: int,
     states = start + (end - start) * min_jerk(tau)
     contact = (t >= t_grasp) & (t <= t_release)
     return Timeline(states, contact, t_reach, t_grasp, t_release, release)
+
+
+def follow_hand(obj: ProceduralObject, tl: Timeline, palms: dict[str, np.ndarray],
+                grid: int = 2001) -> Timeline:
+    """Re-time the joint states so the part goes where the solved hands took it.
+
+    The script asks the palm to follow the handle; the solved body only approximately does
+    (reach, smoothness, collisions). Here the part follows the hand instead: while the hand
+    holds the handle, the state is the one whose grasp point lies closest to the palm(s)
+    (palms: side -> [T, 3] world palm centres), kept monotone in the scripted direction; before
+    the hand starts pulling and after it lets go the part stays still. So the part never moves
+    without a hand on it and the hand never lags behind the handle.
+    """
+    start, end = float(tl.states[0]), float(tl.states[-1])
+    if abs(end - start) < 1e-9:
+        return tl
+    s = np.linspace(start, end, grid)
+    P = np.stack([obj.part_pose(x) for x in s])  # [G, 4, 4]
+    cost = 0.0
+    for g in obj.grasps:
+        pt = P[:, :3, :3] @ g.point + P[:, :3, 3]  # [G, 3]
+        cost = cost + ((palms[g.side][:, None] - pt[None]) ** 2).sum(-1)  # [T, G]
+    best = s[np.argmin(cost, axis=1)]
+    moving = np.abs(tl.states - start) > 1e-6
+    first = int(np.argmax(moving)) if moving.any() else len(s)
+    states = np.full(len(tl.states), start)
+    hold = tl.contact & (np.arange(len(states)) >= max(first - 1, tl.t_grasp))
+    progress = np.where(hold, (best - start) / (end - start), 0.0)
+    progress = np.maximum.accumulate(np.clip(progress, 0.0, 1.0))
+    states = start + (end - start) * progress
+    return replace(tl, states=states)
+
+
+def hold_untouched(states: np.ndarray, touching: np.ndarray) -> np.ndarray:
+    """States [T] with every change between frames t-1 and t dropped unless the hand touches
+    the handle on both frames (touching [T] bool): the part moves only when it is held."""
+    steps = np.diff(states) * (touching[1:] & touching[:-1])
+    return states[0] + np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def thicken_back(prim: Primitive, depth: float) -> Primitive:
+    """The panel ``prim`` extended by ``depth`` behind its front face (the face towards +y at
+    state 0, where the person stands). A thin door is a weak barrier for a gradient solver: a
+    finger past its mid-plane is pushed out of the back. Behind a closed door is the object's
+    inside anyway, and an open door's back is no place for a hand holding its front."""
+    R = prim.pose[:3, :3]
+    k = int(np.argmax(np.abs(R[1])))
+    if prim.kind == "cylinder" and k != 2:
+        return prim
+    size = np.array(prim.size, float)
+    size[k] += depth
+    pose = prim.pose.copy()
+    pose[:3, 3] -= R[:, k] * np.sign(R[1, k]) * depth / 2
+    return Primitive(prim.kind, size, pose, prim.material, prim.moving, prim.role)
 
 
 # --- the body's joints that the solver moves ------------------------------------------------
@@ -270,7 +324,9 @@ class MotionSolver:
         self.body, self.rig, self.obj, self.shape = body, rig, obj, shape
         self.names = body.joint_names
         self.sdf = TorchSDF(obj.primitives + obj.support)
-        self.collider = Collider(obj.primitives + obj.support)
+        # The solver collides with thicker doors than the exact solid (see thicken_back).
+        self.collider = Collider([thicken_back(p, 0.06) if p.role in ("door", "front") else p
+                                  for p in obj.primitives + obj.support])
         # Hands may wrap the handle (a 14 mm bar cannot be entered by 1 cm): they collide with
         # everything else.
         self.is_handle = [p.role.startswith("handle") and float(np.min(p.size)) < 0.03

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import time
@@ -19,7 +20,7 @@ from arthoi.io import atomic_dir, write_json, write_npy, write_npz
 from arthoi.priors.procedural import textures as tx
 from arthoi.priors.procedural.assets import ProceduralObject, make_object
 from arthoi.priors.procedural.choreography import (
-    MotionSolver, build_rig, choose_placement, plan_timeline, _hand_targets)
+    MotionSolver, build_rig, choose_placement, follow_hand, hold_untouched, plan_timeline, _hand_targets)
 from arthoi.priors.procedural.primitives import Primitive, merge_meshes, primitive_mesh, sdf_numpy
 from arthoi.priors.procedural.prompt import parse_prompt
 from arthoi.priors.procedural.render import (
@@ -111,7 +112,7 @@ def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, person_xy: np
     the interaction; back off until object and person fit the frame with a margin."""
     fov = np.deg2rad(rng.uniform(52, 62))
     f = size / 2 / np.tan(fov / 2)
-    K = np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]])
+    K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
     pts = np.concatenate([obj_pts, human_pts])
     centre = 0.5 * (pts.min(0) + pts.max(0))
     target = np.array([centre[0], centre[1], float(np.clip(centre[2], 0.7, 1.1))])
@@ -222,26 +223,39 @@ def generate_scene(prompt: str, out: Path, category: str | None = None, seed: in
         with torch.no_grad():
             posed = body.forward(result.params)
         vertices = posed.vertices.numpy().astype(np.float32)
-        grasp_d = _hand_handle_distance(obj, tl.states, vertices, hand_ids,
-                                        [g.side for g in obj.grasps], tl.contact)
-        # Ground-truth contact is the hand touching the handle; the part may only move while
-        # it is touched (the scripted hold begins and ends at rest, so arrival frames count).
-        touching = tl.contact & (np.nan_to_num(grasp_d, nan=np.inf) <= cfg.contact_tolerance_m)
+        scripted = abs(float(tl.states[-1] - tl.states[0]))
+        tl = follow_hand(obj, tl, {g.side: vertices[:, rig.palm_ids[g.side]].mean(1)
+                                   for g in obj.grasps})
+        # Ground-truth contact is the hand touching the handle, and the part moves only while
+        # it is touched: a hand that slips makes the part stop, never move on its own.
+        for _ in range(6):
+            grasp_d = _hand_handle_distance(obj, tl.states, vertices, hand_ids,
+                                            [g.side for g in obj.grasps], tl.contact)
+            touching = tl.contact & (np.nan_to_num(grasp_d, nan=np.inf)
+                                     <= cfg.contact_tolerance_m)
+            held = hold_untouched(tl.states, touching)
+            if np.allclose(held, tl.states, atol=1e-6):
+                break
+            tl = dataclasses.replace(tl, states=held)
         moving = _moving_frames(obj, tl.states)
         driven = grasp_d.copy()
         driven[~moving] = np.nan
         depth = _max_penetration(obj, tl.states, vertices)
+        # The hand may slip before the end of the arc; keep most of the scripted motion.
+        achieved = abs(float(tl.states[-1] - tl.states[0])) / max(scripted, 1e-9)
         score = max(np.nanmax(np.nan_to_num(driven, nan=0.0)) / cfg.contact_tolerance_m,
-                    depth / cfg.penetration_tolerance_m)
+                    depth / cfg.penetration_tolerance_m, (1.0 - achieved) / 0.2)
         if best is None or score < best[0]:
-            best = (score, tl, result, posed, vertices, driven, depth, obj.limits, touching)
+            best = (score, tl, result, posed, vertices, driven, depth, obj.limits, touching,
+                    achieved)
         if score <= 1.0:
             break
         # Shrink the joint range and try again: the person could not follow the whole arc.
         lo, hi = obj.limits
         obj.limits = (lo, lo + 0.85 * (hi - lo))
-    score, tl, result, posed, vertices, grasp_d, depth, obj.limits, touching = best
+    score, tl, result, posed, vertices, grasp_d, depth, obj.limits, touching, achieved = best
     quality = {"ok": bool(score <= 1.0),
+               "achieved_motion_fraction": achieved,
                "max_hand_handle_distance_m": float(np.nanmax(np.nan_to_num(grasp_d, nan=0.0))),
                "max_penetration_m": float(depth),
                "contact_tolerance_m": cfg.contact_tolerance_m,
@@ -250,7 +264,8 @@ def generate_scene(prompt: str, out: Path, category: str | None = None, seed: in
         raise GenerationError(
             f"{category} seed {seed}: no valid motion after {cfg.max_attempts} attempts "
             f"(hand {np.nanmax(np.nan_to_num(grasp_d, nan=0.0)) * 100:.1f} cm from the handle, "
-            f"deepest vertex {depth * 100:.1f} cm inside the object)")
+            f"deepest vertex {depth * 100:.1f} cm inside the object, "
+            f"{achieved * 100:.0f}% of the scripted motion)")
     timings["motion"] = time.perf_counter() - t1
     joints = posed.joints.numpy().astype(np.float32)
     rest = body.forward(_rest_params(body, shape))

@@ -201,7 +201,7 @@ class Collider:
         self.dtype = dtype
 
     def near_pairs(self, x: torch.Tensor, part_poses: torch.Tensor, radius: float,
-                   skip: list[bool] | None = None, max_pairs: int = 20000):
+                   skip: list[bool] | None = None, max_pairs: int = 8000):
         """For each primitive, the (t, v) indices of points x [T, V, 3] within ``radius`` of
         its surface (or inside it) at each frame's state (part_poses [T, 4, 4]). A bounding
         sphere test first discards primitives no point comes near."""

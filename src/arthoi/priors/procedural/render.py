@@ -91,8 +91,9 @@ class SceneRenderer:
         pr = _pyrender()
         self.pr = pr
         self.scene = pr.Scene(bg_color=[0.0, 0.0, 0.0, 1.0], ambient_light=[ambient] * 3)
-        cam = pr.IntrinsicsCamera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], znear=0.05,
-                                  zfar=50.0)
+        # OpenCV puts pixel centres at integer coordinates, OpenGL at half-integers.
+        cam = pr.IntrinsicsCamera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2] + 0.5, cy=K[1, 2] + 0.5,
+                                  znear=0.05, zfar=50.0)
         T_wc = np.linalg.inv(T_cw)
         self.scene.add(cam, pose=T_wc @ _CV_TO_GL)
         for light in lights:
