@@ -20,19 +20,19 @@ def test_scene_folder_is_valid(small_scene):
     scene = load_scene(root)
     assert scene.image_size == (256, 256) and scene.has_human
     frames = read_video(scene.video)
-    assert frames.shape == (16, 256, 256, 3)
+    assert frames.shape == (32, 256, 256, 3)
     g = read_gaussians_ply(scene.object_gaussians)
     labels = np.load(root / "gt" / "part_labels.npy")
     assert labels.shape == (len(g),) and 0 < labels.sum() < len(g)
     art = json.loads((root / "gt" / "articulation.json").read_text())
-    assert art["type"] == "revolute" and len(art["states"]) == 16
+    assert art["type"] == "revolute" and len(art["states"]) == 32
     assert np.isclose(np.linalg.norm(art["axis"]), 1.0)
     poses = np.load(root / "gt" / "part_poses.npy")
-    assert poses.shape == (16, 4, 4) and np.allclose(poses[0], np.eye(4))
+    assert poses.shape == (32, 4, 4) and np.allclose(poses[0], np.eye(4))
     human = np.load(root / "gt" / "human.npz")
-    assert human["vertices"].shape[:2] == (16, 13718)
-    assert human["joints"].shape[0] == 16 and len(human["joint_names"]) == human["joints"].shape[1]
-    assert np.load(root / "gt" / "contacts.npy").shape == (16, 2)
+    assert human["vertices"].shape[:2] == (32, 13718)
+    assert human["joints"].shape[0] == 32 and len(human["joint_names"]) == human["joints"].shape[1]
+    assert np.load(root / "gt" / "contacts.npy").shape == (32, 2)
 
 
 def test_asset_carries_no_part_labels(small_scene):

@@ -62,6 +62,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from arthoi.bench.raster import run_raster_bench
 
         return run_raster_bench(json_path=args.json)
+    if args.what == "perception":
+        from arthoi.bench.perception import run_perception_bench
+
+        return run_perception_bench(args.suite, json_path=args.json, scenes_dir=args.scenes)
     raise ArthoiError(f"unknown benchmark {args.what!r}")
 
 
@@ -90,13 +94,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
-    b.add_argument("what", choices=["generate", "raster"])
+    b.add_argument("what", choices=["generate", "raster", "perception"])
     b.add_argument("--json", help="also write the results to this JSON file")
     b.add_argument("--frames", type=int, default=48)
     b.add_argument("--size", type=int, default=256)
     b.add_argument("--seeds", type=int, nargs="+", default=[0])
     b.add_argument("--categories", nargs="+", choices=CATEGORIES)
     b.add_argument("--sheets", help="generate: copy each scene's contact sheet into this folder")
+    b.add_argument("--suite", default="smoke",
+                   help="perception: scene suite (smoke: one seed per category; standard: two)")
+    b.add_argument("--scenes", help="perception: folder of the suite's generated scenes "
+                                    "(default bench-scenes/SUITE; made once, then reused)")
     b.set_defaults(func=_cmd_bench)
     return p
 

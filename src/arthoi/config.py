@@ -222,7 +222,10 @@ class MaskConfig:
     """Weight of a given soft prior (previous mask, rendered silhouette) against the prompts'
     density prior when setting GrabCut's probable labels."""
     temporal_prior: bool = True
-    """``segment_video``: warp the previous frame's mask with optical flow and use it as prior."""
+    """``segment_video``: warp the previous frame's mask with optical flow and use it as prior
+    (and, on frames where no positive prompt is visible, as the prompts)."""
+    prior_prompt_step: int = 4
+    """Grid spacing (px) of the positive prompts taken from the carried-over mask."""
     fill_holes: bool = True
     """Fill holes enclosed by the mask (then clip to the region again)."""
     negative_change_threshold: float = 3.0
@@ -236,6 +239,10 @@ class MaskConfig:
     median difference is the video's noise level: compression, flicker)."""
     change_radius: int = 2
     """Half side (px) of the window of that comparison."""
+    static_max_motion: float = 0.004
+    """``segment_tracks``: a track below the dynamic threshold is a negative prompt only if it
+    never moved more than this fraction of the image diagonal (~1.4 px at 256²: tracking
+    noise); slower-moving tracks (the part near its hinge) prompt nothing."""
 
     human_backend: str = "pose"
     """"pose" (MediaPipe Pose segmentation), "selfie" (MediaPipe selfie segmentation), "both"
@@ -275,12 +282,17 @@ class MaskConfig:
             raise ArthoiError("masks.grabcut_iterations must be at least 1")
         if self.crop_margin < 0:
             raise ArthoiError(f"masks.crop_margin must be >= 0, got {self.crop_margin}")
+        if self.prior_prompt_step < 1:
+            raise ArthoiError("masks.prior_prompt_step must be at least 1 pixel")
         if not 0 <= self.prior_weight <= 1:
             raise ArthoiError(f"masks.prior_weight must be in [0, 1], got {self.prior_weight}")
         if min(self.negative_change_threshold, self.negative_change_noise,
                self.change_radius) < 0:
             raise ArthoiError("masks.negative_change_threshold, negative_change_noise and "
                               "change_radius must be >= 0")
+        if not 0 <= self.static_max_motion < 0.05:
+            raise ArthoiError(f"masks.static_max_motion must be in [0, 0.05), "
+                              f"got {self.static_max_motion}")
         if self.human_backend not in ("pose", "selfie", "both", "folder"):
             raise ArthoiError(f"masks.human_backend must be 'pose', 'selfie', 'both' or "
                               f"'folder', got {self.human_backend!r}")
@@ -306,6 +318,9 @@ class BodyFitConfig:
     """MediaPipe Pose detection and tracking thresholds."""
     min_landmark_confidence: float = 0.3
     """Landmarks below this visibility x presence are ignored by the fit."""
+    confidence_power: float = 1.0
+    """Keypoint weights are confidence ** this: above 1, MediaPipe's guesses for occluded
+    limbs (confidence ~0.3-0.6) count for less against clearly visible ones."""
     interpolated_confidence: float = 0.2
     """Weight factor of keypoints interpolated over frames without a detection."""
     placement_window: int = 9
@@ -313,6 +328,8 @@ class BodyFitConfig:
     optimizer: str = "lbfgs"
     """"lbfgs" (strong-Wolfe line search; converges in far fewer steps on this smooth
     least-squares-like objective) or "adam"."""
+    lbfgs_history: int = 100
+    """Past steps L-BFGS keeps for its Hessian estimate."""
     iterations_global: int = 40
     """Adam steps on root rotation and position only (the body stays relaxed)."""
     iterations: int = 160
@@ -346,7 +363,7 @@ class BodyFitConfig:
     """Weight of the relaxed-pose prior (per-joint stiffness is in body_fit's rig)."""
     w_limits: float = 1.0
     """Weight of the elbow/knee hinge limits (off-axis rotation, over- and back-bending)."""
-    w_foot_skate: float = 1000.0
+    w_foot_skate: float = 100.0
     """Weight of the horizontal sole velocity on frames where the sole is on the floor
     (squared metres per frame): planted feet tie every frame's depth together."""
     foot_contact_height: float = 0.02
@@ -382,6 +399,26 @@ class BodyFitConfig:
 
 
 @dataclass
+class Stage1Config:
+    """Stage I, object articulation (SPEC §3.2). Defaults are SPEC's."""
+
+    tau_f: float = 0.02
+    """A track is dynamic when its largest displacement from its first visible position,
+    over its visible frames, exceeds this fraction of the image diagonal."""
+    min_visible_frames: int = 4
+    """Tracks visible on fewer frames are not classified (too little evidence)."""
+    moving_state_frac: float = 0.1
+    """Frames whose dynamic tracks have moved by at least this fraction of their largest
+    displacement count as frames where the part has moved (dense masks are made there)."""
+
+    def validate(self) -> None:
+        if not 0 < self.tau_f < 0.5:
+            raise ArthoiError(f"stage1.tau_f must be in (0, 0.5), got {self.tau_f}")
+        if self.min_visible_frames < 2:
+            raise ArthoiError("stage1.min_visible_frames must be >= 2")
+
+
+@dataclass
 class Config:
     """The whole run configuration."""
 
@@ -389,6 +426,7 @@ class Config:
     tracks: TrackConfig = field(default_factory=TrackConfig)
     masks: MaskConfig = field(default_factory=MaskConfig)
     body_fit: BodyFitConfig = field(default_factory=BodyFitConfig)
+    stage1: Stage1Config = field(default_factory=Stage1Config)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -14,18 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from arthoi.bench.suites import PROMPTS
 from arthoi.config import GenerateConfig
 from arthoi.priors.procedural.prompt import CATEGORIES
-
-PROMPTS = {
-    "cabinet": "Open the cabinet.",
-    "drawer": "Pull open the drawer.",
-    "fridge": "Open the fridge, find what you need.",
-    "microwave": "Open the microwave.",
-    "laptop": "Close the laptop screen gently.",
-    "washing_machine": "Open the washing machine door.",
-    "box": "Push the box away.",
-}
 
 
 def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=None,

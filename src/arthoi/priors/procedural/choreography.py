@@ -281,6 +281,7 @@ class SolveResult:
     params: BodyParams
     palm_error: np.ndarray  # [T] distance (m) from the palm point to its target, contact frames
     min_sdf: np.ndarray  # [T] smallest signed distance of the collision vertices
+    timeline: Timeline  # the script re-timed to follow the solved hands (see follow_hand)
 
 
 def _hand_targets(obj, tl: Timeline, rest_palm: dict[str, np.ndarray]):
@@ -338,6 +339,7 @@ class MotionSolver:
         self.w_collision, self.margin, self.hand_margin = 20000.0, 0.01, 0.003
         self.w_head = 5.0
         self.repairs, self.repair_iterations, self.repair_threshold = 2, 40, 0.02
+        self.polish_iterations = 30
         self.free_fraction = 0.5
         self.debug = {}
 
@@ -498,18 +500,27 @@ class MotionSolver:
             loss.backward()
             return loss
 
-        def palm_errors() -> np.ndarray:
+        def palms() -> dict[str, torch.Tensor]:
             ids, n_col = cur["ids"], cur["n_col"]
             with torch.no_grad():
                 out = self.body.forward(self._assemble(v, T), vertex_ids=ids)
+            return {side: out.vertices[:, slice(n_col + n_sole, n_col + n_sole + n_palm)
+                                       if side == "left" else slice(n_col + n_sole + n_palm,
+                                                                    None)].mean(1)
+                    for side in active_sides}
+
+        def palm_errors() -> np.ndarray:
             err = np.zeros(T)
-            for side in active_sides:
-                pos, *_ = tgt[side]
-                sl = slice(n_col + n_sole, n_col + n_sole + n_palm) if side == "left" else slice(
-                    n_col + n_sole + n_palm, None)
-                e = (out.vertices[:, sl].mean(1) - pos).norm(dim=-1).numpy()
+            for side, palm in palms().items():
+                e = (palm - tgt[side][0]).norm(dim=-1).numpy()
                 err = np.maximum(err, np.where(tl.contact, e, 0.0))
             return err
+
+        def step_collide(opt, iterations: int) -> None:
+            for it in range(iterations):
+                state["refresh"] = it % 8 == 0
+                state["collide"] = True
+                opt.step(closure)
 
         # Reach first without collisions (contact with surfaces early on traps the hand on the
         # wrong side), then push the body out of the object from that warm start.
@@ -519,6 +530,14 @@ class MotionSolver:
             state["refresh"] = (it - free_iters) % 8 == 0
             opt.step(closure)
             sched.step()
+        # The part follows the hands as solved (the arc they could reach); targets and part
+        # poses follow, so the polish below sees the motion the video will show.
+        tl = follow_hand(self.obj, tl, {k: p.numpy() for k, p in palms().items()})
+        targets = _hand_targets(self.obj, tl, rest_palm)
+        tgt.update({s: tuple(torch.tensor(a, dtype=torch.float32) for a in vals)
+                    for s, vals in targets.items()})
+        part_poses = torch.tensor(np.stack([self.obj.part_pose(s) for s in tl.states]),
+                                  dtype=torch.float32)
         # Repair: frames stuck in a poor local minimum (the hand caught on the wrong side of
         # the moving part) restart from their good neighbours' interpolated pose.
         for _ in range(self.repairs):
@@ -538,10 +557,9 @@ class MotionSolver:
                         w = 0.0 if a == b else (t - a) / (b - a)
                         flat[t] = (1 - w) * flat[a] + w * flat[b]
             opt = torch.optim.Adam([x for k, x in v.items() if k not in idle], lr=self.lr * 0.3)
-            for it in range(self.repair_iterations):
-                state["refresh"] = it % 8 == 0
-                state["collide"] = True
-                opt.step(closure)
+            step_collide(opt, self.repair_iterations)
+        step_collide(torch.optim.Adam([x for k, x in v.items() if k not in idle],
+                                      lr=self.lr * 0.3), self.polish_iterations)
 
         err = palm_errors()
         with torch.no_grad():
@@ -549,4 +567,4 @@ class MotionSolver:
             out = self.body.forward(params, vertex_ids=cur["ids"])
             dmin = self.sdf(out.vertices[:, :cur["n_col"]],
                             part_poses[:, None]).min(1).values.numpy()
-        return SolveResult(params.detach(), err, dmin)
+        return SolveResult(params.detach(), err, dmin, tl)

@@ -20,7 +20,7 @@ from arthoi.io import atomic_dir, write_json, write_npy, write_npz
 from arthoi.priors.procedural import textures as tx
 from arthoi.priors.procedural.assets import ProceduralObject, make_object
 from arthoi.priors.procedural.choreography import (
-    MotionSolver, build_rig, choose_placement, follow_hand, hold_untouched, plan_timeline, _hand_targets)
+    MotionSolver, build_rig, choose_placement, hold_untouched, plan_timeline, _hand_targets)
 from arthoi.priors.procedural.primitives import Primitive, merge_meshes, primitive_mesh, sdf_numpy
 from arthoi.priors.procedural.prompt import parse_prompt
 from arthoi.priors.procedural.render import (
@@ -224,8 +224,7 @@ def generate_scene(prompt: str, out: Path, category: str | None = None, seed: in
             posed = body.forward(result.params)
         vertices = posed.vertices.numpy().astype(np.float32)
         scripted = abs(float(tl.states[-1] - tl.states[0]))
-        tl = follow_hand(obj, tl, {g.side: vertices[:, rig.palm_ids[g.side]].mean(1)
-                                   for g in obj.grasps})
+        tl = result.timeline
         # Ground-truth contact is the hand touching the handle, and the part moves only while
         # it is touched: a hand that slips makes the part stop, never move on its own.
         for _ in range(6):

@@ -1,0 +1,1 @@
+"""Stage I: the object articulation from the video (SPEC §3.2)."""

@@ -1,0 +1,349 @@
+"""Point tracks: the default tracker on synthetic motion with known answers, the CoTracker
+importer, the Tracks file round trip, and the ground-truth tracks of the benchmark."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from arthoi.bench.perception_gt import evaluate_tracks, gt_tracks
+from arthoi.config import TrackConfig
+from arthoi.errors import ArthoiError, SceneError, ShapeError
+from arthoi.perception.tracks import Tracks, load_cotracker, run_tracker, track_points
+from arthoi.scene.video import write_depth_png, write_mask_png
+
+H = W = 96
+
+
+def _texture(seed: int, size: int = H) -> np.ndarray:
+    """Smoothed noise with a contrast like real surfaces, float32 grey levels."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (size, size)).astype(np.float32), (0, 0), 1.5)
+    return (img - img.mean()) / img.std() * 45 + 128
+
+
+def _rgb(grey: np.ndarray) -> np.ndarray:
+    return np.repeat(np.clip(np.round(grey), 0, 255).astype(np.uint8)[..., None], 3, -1)
+
+
+def _affine(t: int) -> np.ndarray:
+    """[2, 3] motion of frame t: rotation 1.5°/frame about the centre + sub-pixel drift."""
+    ang = np.deg2rad(1.5 * t)
+    R = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+    c = np.array([W / 2, H / 2])
+    M = np.zeros((2, 3))
+    M[:, :2] = R
+    M[:, 2] = c + np.array([0.63, 0.37]) * t - R @ c
+    return M
+
+
+@pytest.fixture(scope="module")
+def moving_clip():
+    """12 frames of a texture under known rotation + translation, and the motion."""
+    tex = _texture(0)
+    frames = np.stack([_rgb(cv2.warpAffine(tex, _affine(t), (W, H), flags=cv2.INTER_CUBIC,
+                                           borderMode=cv2.BORDER_REFLECT)) for t in range(12)])
+    return frames, [_affine(t) for t in range(12)]
+
+
+def _apply(M: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    return xy @ M[:, :2].T + M[:, 2]
+
+
+def test_subpixel_rotation_and_translation(moving_clip):
+    frames, motion = moving_clip
+    ys, xs = np.mgrid[28:70:6, 28:70:6]
+    q0 = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    queries = np.concatenate([np.zeros((len(q0), 1)), q0], 1)
+    tracks = track_points(frames, queries, config=TrackConfig(reseed_every=0))
+    truth = np.stack([_apply(M, q0) for M in motion])
+    epe = np.linalg.norm(tracks.xy - truth, axis=-1)
+    assert tracks.visible.all()
+    assert epe.mean() < 0.3 and epe.max() < 0.6
+    assert (tracks.query_frame == 0).all()
+    np.testing.assert_allclose(tracks.queries, queries, atol=1e-4)
+
+
+def test_later_queries_are_tracked_backward(moving_clip):
+    frames, motion = moving_clip
+    t_q = 7
+    pts = np.array([[40.3, 45.6], [55.0, 38.2], [47.7, 58.1]])  # sub-pixel query positions
+    seen = _apply(motion[t_q], pts)
+    tracks = track_points(frames, np.concatenate([np.full((3, 1), t_q), seen], 1))
+    # Back to frame-0 coordinates, then forward with each frame's motion.
+    Minv = cv2.invertAffineTransform(motion[t_q])
+    truth = np.stack([_apply(M, _apply(Minv, seen)) for M in motion])
+    epe = np.linalg.norm(tracks.xy - truth, axis=-1)
+    assert tracks.visible.all() and epe.max() < 0.3
+    assert (tracks.query_frame == t_q).all()
+
+
+def _occluded_clip():
+    """A texture drifting right by 0.4 px/frame; a flat grey rectangle covers x in [34, 66),
+    y in [28, 68) on frames 5-9 only."""
+    tex = _texture(1, size=H + 32)  # larger than the frame: new texture drifts into view
+    frames, T = [], 16
+    for t in range(T):
+        img = cv2.warpAffine(tex, np.float32([[1, 0, 0.4 * t - 16], [0, 1, -16]]), (W, H),
+                             flags=cv2.INTER_CUBIC)
+        if 5 <= t <= 9:
+            img[28:68, 34:66] = 90.0
+        frames.append(_rgb(img))
+    return np.stack(frames)
+
+
+def test_occlusion_marked_and_recovered():
+    frames = _occluded_clip()
+    ys, xs = np.mgrid[10:88:4, 10:80:4]
+    q0 = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    tracks = track_points(frames, np.concatenate([np.zeros((len(q0), 1)), q0], 1))
+    truth = q0[None] + np.array([0.4, 0.0]) * np.arange(len(frames))[:, None, None]
+    epe = np.linalg.norm(tracks.xy - truth, axis=-1)
+    x, y = truth[..., 0], truth[..., 1]
+    # Points at least 2 px inside the rectangle on frames 5-9.
+    covered = (x > 36) & (x < 63.5) & (y > 30) & (y < 65.5)
+    covered[:5] = covered[10:] = False
+    # Points whose template never comes near it.
+    far = ~((x > 25) & (x < 75) & (y > 19) & (y < 77)).any(0)
+    assert covered.sum() >= 20 and far.sum() >= 20
+    assert not tracks.visible[covered].any()
+    assert (tracks.confidence[covered] == 0).all()
+    # Re-acquired once the square is gone, at the right place.
+    hidden = covered.any(0)
+    assert tracks.visible[11:, hidden].mean() > 0.95
+    assert np.median(epe[11:, hidden]) < 0.3
+    # Points far from the square are never disturbed.
+    assert tracks.visible[:, far].all() and epe[:, far].max() < 0.3
+
+
+def test_grid_seeds_follow_the_mask(moving_clip):
+    frames, motion = moving_clip
+    mask = np.zeros((H, W), bool)
+    mask[30:60, 25:70] = True
+    tracks = track_points(frames, grid_step=5, mask=mask, config=TrackConfig(reseed_every=0))
+    q = tracks.queries
+    assert len(tracks) > 40 and (q[:, 0] == 0).all()
+    assert mask[q[:, 2].astype(int), q[:, 1].astype(int)].all()
+    truth = np.stack([_apply(M, q[:, 1:]) for M in motion])
+    assert np.median(np.linalg.norm(tracks.xy - truth, axis=-1)[tracks.visible]) < 0.1
+
+
+def test_reseeding_fills_regions_that_lose_their_tracks():
+    frames = _occluded_clip()
+    # Every 4 frames, grid cells without a visible track get new tracks: around the grey
+    # rectangle while it is there (not on its flat middle, where nothing can be tracked), and
+    # along the left border, where new texture drifts into view.
+    tracks = track_points(frames, grid_step=4, config=TrackConfig(reseed_every=4))
+    late = tracks.query_frame > 0
+    q = tracks.queries
+    assert late.sum() > 10 and (tracks.query_frame[late] % 4 == 0).all()
+    assert tracks.visible[tracks.query_frame, np.arange(len(tracks))].all()
+    on_square = late & (q[:, 1] >= 44) & (q[:, 1] <= 56) & (q[:, 2] >= 38) & (q[:, 2] <= 58)
+    assert not on_square.any()
+    # Re-seeds on the border are followed backward to frame 0 at the true drift.
+    border = late & (q[:, 1] < 12)
+    assert border.sum() >= 5
+    t = np.arange(len(frames))[:, None]
+    truth_x = q[border, 1] + 0.4 * (t - q[border, 0])
+    err = np.hypot(tracks.xy[:, border, 0] - truth_x, tracks.xy[:, border, 1] - q[border, 2])
+    vis = tracks.visible[:, border]
+    assert np.median(err[vis]) < 0.1
+    assert vis[8:].mean() > 0.9  # earlier, their templates reach past the image border
+
+
+def test_import_is_light():
+    code = ("import sys, arthoi.perception.tracks, arthoi.bench.perception_gt; "
+            "print(sorted(m for m in ('cv2', 'torch', 'scipy', 'imageio') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_track_points_rejects_bad_input(moving_clip):
+    frames, _ = moving_clip
+    with pytest.raises(ShapeError):
+        track_points(frames[..., 0])
+    with pytest.raises(ShapeError):
+        track_points(frames, np.array([[0.5, 10.0, 10.0]]))  # fractional frame index
+    with pytest.raises(ShapeError):
+        track_points(frames, np.array([[12, 10.0, 10.0]]))  # past the last frame
+    with pytest.raises(ShapeError):
+        track_points(frames, mask=np.ones((5, 5), bool))
+    with pytest.raises(ArthoiError):
+        track_points(frames, config=TrackConfig(lk_window=8))
+
+
+# --------------------------------------------------------------------------------------------
+# Tracks files and the CoTracker importer
+
+
+def _random_tracks(T=5, N=7, seed=0) -> Tracks:
+    rng = np.random.default_rng(seed)
+    vis = rng.random((T, N)) > 0.3
+    return Tracks(rng.uniform(0, 100, (T, N, 2)), vis, rng.integers(0, T, N),
+                  np.where(vis, rng.random((T, N)), 0.0))
+
+
+def test_tracks_save_load_round_trip(tmp_path):
+    tracks = _random_tracks()
+    tracks.save(tmp_path / "tracks.npz")
+    back = Tracks.load(tmp_path / "tracks.npz")
+    for name in ("xy", "visible", "query_frame", "confidence"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(tracks, name))
+    assert back.source == "opencv" and back.xy.dtype == np.float32
+    sub = tracks.subset(np.array([4, 1]))
+    np.testing.assert_array_equal(sub.xy, tracks.xy[:, [4, 1]])
+    assert len(sub) == 2 and sub.num_frames == 5
+    with pytest.raises(ShapeError):
+        Tracks(np.zeros((3, 4, 2)), np.zeros((3, 5), bool), np.zeros(4))
+    np.savez(tmp_path / "other.npz", a=np.zeros(3))
+    with pytest.raises(SceneError, match="other.npz"):
+        Tracks.load(tmp_path / "other.npz")
+
+
+def test_cotracker_npz_npy_pt(tmp_path):
+    rng = np.random.default_rng(3)
+    T, N = 6, 9
+    xy = rng.uniform(0, 200, (T, N, 2)).astype(np.float32)
+    vis = rng.random((T, N)) > 0.4
+    vis[0] = True
+    queries = np.concatenate([np.zeros((N, 1)), xy[0]], 1)
+
+    np.savez(tmp_path / "a.npz", pred_tracks=xy[None], pred_visibility=vis[None],
+             queries=queries[None])
+    a = load_cotracker(tmp_path / "a.npz", num_frames=T)
+    np.testing.assert_allclose(a.xy, xy)
+    np.testing.assert_array_equal(a.visible, vis)
+    assert a.source == "cotracker" and (a.query_frame == 0).all()
+
+    logits = np.where(vis, 3.0, -3.0) + rng.normal(0, 0.5, (T, N))
+    torch.save({"pred_tracks": torch.from_numpy(xy)[None],
+                "pred_visibility": torch.from_numpy(logits)[None, ..., None]}, tmp_path / "b.pt")
+    b = load_cotracker(tmp_path / "b.pt")
+    np.testing.assert_array_equal(b.visible, vis)
+    assert np.all((b.confidence > 0.5) == vis)
+
+    torch.save((torch.from_numpy(xy), torch.from_numpy(vis.astype(np.float32) * 0.9)),
+               tmp_path / "c.pt")
+    np.testing.assert_array_equal(load_cotracker(tmp_path / "c.pt").visible, vis)
+
+    np.save(tmp_path / "d.npy", np.concatenate([xy, vis[..., None]], -1))
+    d = load_cotracker(tmp_path / "d.npy")
+    np.testing.assert_allclose(d.xy, xy)
+    np.testing.assert_array_equal(d.visible, vis)
+    # Without queries, a track's query frame is its first visible frame.
+    late = np.ones((T, 1), bool)
+    late[:2] = False
+    np.savez(tmp_path / "e.npz", tracks=xy[:, :1], visibility=late)
+    assert load_cotracker(tmp_path / "e.npz").query_frame[0] == 2
+
+
+def test_cotracker_bad_files_name_the_file(tmp_path):
+    xy = np.zeros((4, 3, 2), np.float32)
+    vis = np.ones((4, 3), bool)
+    bad = {
+        "keys.npz": lambda p: np.savez(p, points=xy, visibility=vis),
+        "shape.npz": lambda p: np.savez(p, tracks=xy, visibility=vis[:, :2]),
+        "nan.npz": lambda p: np.savez(p, tracks=np.full_like(xy, np.nan), visibility=vis),
+        "batch.npz": lambda p: np.savez(p, tracks=np.stack([xy, xy]), visibility=vis),
+        "dict.npy": lambda p: np.save(p, {"tracks": xy}, allow_pickle=True),
+        "obj.pt": lambda p: torch.save({"tracks": torch.zeros(4, 3, 2),
+                                        "visibility": torch.ones(4, 3), "fn": _texture}, p),
+        "wrong.pt": lambda p: torch.save([torch.zeros(3)], p),
+        "plain.txt": lambda p: p.write_text("x"),
+    }
+    for name, write in bad.items():
+        write(tmp_path / name)
+        with pytest.raises(SceneError, match=name.replace(".", r"\.")):
+            load_cotracker(tmp_path / name)
+    np.savez(tmp_path / "ok.npz", tracks=xy, visibility=vis)
+    with pytest.raises(SceneError, match="4 frames"):
+        load_cotracker(tmp_path / "ok.npz", num_frames=5)
+    with pytest.raises(SceneError, match="not found"):
+        load_cotracker(tmp_path / "missing.npz")
+
+
+def test_run_tracker_dispatches_on_backend(tmp_path, moving_clip):
+    frames, _ = moving_clip
+    xy = np.zeros((len(frames), 2, 2), np.float32)
+    np.savez(tmp_path / "ct.npz", tracks=xy, visibility=np.ones((len(frames), 2)))
+    cfg = TrackConfig(backend="cotracker", cotracker_path=str(tmp_path / "ct.npz"))
+    assert run_tracker(frames, cfg).source == "cotracker"
+    with pytest.raises(ArthoiError, match="cotracker_path"):
+        run_tracker(frames, TrackConfig(backend="cotracker"))
+
+
+# --------------------------------------------------------------------------------------------
+# Ground-truth tracks (arthoi.bench.perception_gt)
+
+
+def _plane_scene(root, T=3, size=32, f=40.0, depth=2.0, step_m=0.05):
+    """A fronto-parallel wall at z = depth (camera = world frame); its left half is the
+    moving part, sliding +x by step_m per frame; a 'person' covers the top-right corner at
+    the last frame."""
+    K = [[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1]]
+    (root / "object").mkdir(parents=True)
+    (root / "object" / "gaussians.ply").write_bytes(b"")
+    (root / "video.mp4").write_bytes(b"")
+    (root / "scene.json").write_text(json.dumps({
+        "format": "arthoi.scene/1", "prompt": "open it", "fps": 24, "image_size": [size, size],
+        "camera": {"K": K, "T_cw": np.eye(4).tolist()},
+        "object": {"gaussians": "object/gaussians.ply"}, "video": "video.mp4"}))
+    poses = np.tile(np.eye(4), (T, 1, 1))
+    poses[:, 0, 3] = step_m * np.arange(T)
+    gt = root / "gt"
+    gt.mkdir()
+    np.save(gt / "part_poses.npy", poses)
+    shift = f * step_m / depth  # pixels per frame
+    for t in range(T):
+        part = np.zeros((size, size), bool)
+        part[:, : int(np.floor(size / 2 + shift * t))] = True
+        human = np.zeros((size, size), bool)
+        if t == T - 1:
+            human[:8, 24:] = True
+        write_mask_png(gt / "masks" / "part" / f"{t:05d}.png", part)
+        write_mask_png(gt / "masks" / "human" / f"{t:05d}.png", human)
+        write_mask_png(gt / "masks" / "object" / f"{t:05d}.png", np.ones((size, size), bool))
+        write_depth_png(gt / "depth" / f"{t:05d}.png", np.full((size, size), depth))
+    return shift
+
+
+def test_gt_tracks_on_a_sliding_plane(tmp_path):
+    shift = _plane_scene(tmp_path)  # 1 px per frame
+    queries = np.array([[0, 5.0, 10.0],    # moving part
+                        [0, 25.0, 4.0],    # static, covered by the person at t = 2
+                        [0, 24.0, 20.0],   # static
+                        [2, 9.0, 12.0],    # moving part, seeded on the last frame
+                        [2, 28.0, 3.0]])   # on the person: no ground truth
+    xy, vis = gt_tracks(tmp_path, queries)
+    assert xy.shape == (3, 5, 2) and vis.shape == (3, 5)
+    t = np.arange(3)
+    np.testing.assert_allclose(xy[:, 0, 0], 5.0 + shift * t, atol=1e-4)
+    np.testing.assert_allclose(xy[:, 0, 1], 10.0, atol=1e-4)
+    np.testing.assert_allclose(xy[:, 1], [[25.0, 4.0]] * 3, atol=1e-4)
+    np.testing.assert_allclose(xy[:, 3, 0], 9.0 - shift * (2 - t), atol=1e-4)
+    np.testing.assert_array_equal(vis[:, 1], [True, True, False])
+    assert vis[:, [0, 2, 3]].all()
+    assert np.isnan(xy[:, 4]).all() and not vis[:, 4].any()
+
+
+def test_track_metrics_against_known_errors(tmp_path):
+    _plane_scene(tmp_path)
+    queries = np.array([[0, 5.0, 10.0], [0, 10.0, 20.0],   # moving part
+                        [0, 25.0, 4.0], [0, 24.0, 20.0]])  # static; the first hidden at t = 2
+    gxy, gvis = gt_tracks(tmp_path, queries)
+    xy = gxy.copy()
+    xy[1:, 0, 0] += 1.0  # 1 px off after its query frame: survives
+    xy[2, 1, 0] += 10.0  # 10 px off on the last frame: does not
+    visible = np.ones((3, 4), bool)  # track 2 wrongly visible on the last frame
+    m = evaluate_tracks(tmp_path, Tracks(xy, visible, np.zeros(4, int)))
+    assert (m.tracks, m.moving_tracks) == (4, 2)
+    assert m.moving_survival == pytest.approx(0.5)
+    assert m.precision == pytest.approx(10 / 12)
+    assert m.visibility_accuracy == pytest.approx(11 / 12)
+    assert m.moving_epe_median_px == pytest.approx(0.5)  # errors 0, 1, 1, 0, 0, 10
