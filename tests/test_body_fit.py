@@ -47,7 +47,8 @@ def _true_motion(body, T=6):
     tau = torch.linspace(0, 1, T)[:, None]
     q = rig.relaxed[None].repeat(T, 1, 1)
     for (hinge_slot, axis, _, _), amount in zip(rig.hinges, (1.2, 0.05, 0.3, 0.4)):
-        q[:, hinge_slot] = q[:, hinge_slot] + amount * tau * axis  # elbow L, knee L, elbow R, knee R
+        # elbow L, knee L, elbow R, knee R
+        q[:, hinge_slot] = q[:, hinge_slot] + amount * tau * axis
     q[:, slot["upperarm01.L"]] += tau * torch.tensor([-0.6, 0.0, 0.0])  # arm forwards
     q[:, slot["spine03"]] += tau * torch.tensor([-0.15, 0.0, 0.0])  # a slight lean
     pose = torch.zeros(T, len(body.joint_names) - 1, 3)
@@ -110,6 +111,23 @@ def test_missed_frames_are_interpolated_and_flagged(body, scenario):
     ids = [body.joint_index(n) for n in fit_rig(body).limb_joints]
     assert err[missed][:, ids].mean() < 0.06  # filled from their neighbours
     assert np.isfinite(motion.joints).all()
+
+
+def test_false_detections_are_rejected(body, scenario):
+    """A burst of detections on something else (shifted by a body height) is dropped and
+    filled in, not fitted."""
+    from arthoi.perception.body_fit import reject_false_detections
+
+    camera, params, joints, X = scenario
+    kp = _synth_keypoints(camera, X)
+    kp.uv[2:4] += np.array([120.0, 30.0])
+    kp.detected[4] = False
+    kp.uv[4] = np.nan
+    trusted = reject_false_detections(kp)
+    np.testing.assert_array_equal(trusted, [True, True, False, False, False, True])
+    motion = fit_initial_motion(kp, camera, body)
+    np.testing.assert_array_equal(motion.interpolated, ~trusted)
+    assert _mpjpe(body, motion.joints, joints) < 0.08
 
 
 def test_no_detection_is_an_error(body, scenario):
@@ -194,28 +212,67 @@ SMPLX_PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 1
                  43, 44, 21, 46, 47, 21, 49, 50, 21, 52, 53]
 
 
+# A crude humanoid skeleton in SMPL-X's canonical frame (y up, facing +z, left = +x), T-pose.
+_SMPLX_JOINTS = {
+    "pelvis": (0, 0, 0), "left_hip": (0.09, -0.08, 0), "right_hip": (-0.09, -0.08, 0),
+    "spine1": (0, 0.1, -0.01), "left_knee": (0.1, -0.48, 0.01), "right_knee": (-0.1, -0.48, 0.01),
+    "spine2": (0, 0.24, -0.01), "left_ankle": (0.1, -0.88, -0.02),
+    "right_ankle": (-0.1, -0.88, -0.02), "spine3": (0, 0.36, -0.01),
+    "left_foot": (0.11, -0.93, 0.1), "right_foot": (-0.11, -0.93, 0.1), "neck": (0, 0.55, -0.02),
+    "left_collar": (0.07, 0.48, 0), "right_collar": (-0.07, 0.48, 0), "head": (0, 0.65, 0.01),
+    "left_shoulder": (0.17, 0.5, -0.01), "right_shoulder": (-0.17, 0.5, -0.01),
+    "left_elbow": (0.44, 0.5, -0.02), "right_elbow": (-0.44, 0.5, -0.02),
+    "left_wrist": (0.7, 0.5, -0.01), "right_wrist": (-0.7, 0.5, -0.01), "jaw": (0, 0.6, 0.05),
+    "left_eye_smplhf": (0.03, 0.68, 0.08), "right_eye_smplhf": (-0.03, 0.68, 0.08),
+}
+
+
 def write_synthetic_smplx(path, seed=0, n_v=10475, n_f=20908, n_betas=20):
-    """A random but structurally valid SMPL-X model file (the licensed one is not available):
-    the real vertex count (``smplx`` selects extra joints by fixed vertex ids), a template
-    stretched along +y (SMPL-X's up), sparse random regressor and skinning weights, pose blend
-    shapes on a fifth of the vertices."""
+    """A synthetic SMPL-X model file (the licensed one is not available): the real vertex count
+    and keys, a crude humanoid (one vertex exactly at each joint for the regressor, the rest
+    scattered around their joint and rigidly skinned to it; the face, heel and toe vertices
+    that ``smplx`` and our landmark map use put where they belong), random shape directions
+    and pose blend shapes on a fifth of the vertices."""
+    from arthoi.body.smplx_model import SMPLX_JOINT_NAMES, SMPLX_VERTEX_IDS
+
     rng = np.random.default_rng(seed)
-    J = len(SMPLX_PARENTS)
-    v = rng.normal(0, 0.1, (n_v, 3)) * [1.0, 5.0, 0.5] + [0, 0.3, 0]
+    J = len(SMPLX_JOINT_NAMES)
+    pos = np.zeros((J, 3))
+    for j, name in enumerate(SMPLX_JOINT_NAMES):
+        if name in _SMPLX_JOINTS:
+            pos[j] = _SMPLX_JOINTS[name]
+        else:  # finger joints: along the arm beyond the wrist
+            side = 1.0 if name.startswith("left") else -1.0
+            finger = ("index", "middle", "pinky", "ring", "thumb").index(name.split("_")[1][:-1])
+            k = int(name[-1])
+            pos[j] = (side * (0.72 + 0.025 * k), 0.5, 0.03 - 0.015 * finger)
+    owner = rng.integers(0, J, n_v)
+    owner[:J] = np.arange(J)
+    v = pos[owner] + rng.normal(0, 0.03, (n_v, 3))
+    v[:J] = pos
+    ids = SMPLX_VERTEX_IDS
+    idx = SMPLX_JOINT_NAMES.index
+    special = {"nose": ("head", (0, -0.02, 0.1)), "left_eye": ("head", (0.03, 0.03, 0.09)),
+               "right_eye": ("head", (-0.03, 0.03, 0.09)), "left_ear": ("head", (0.08, 0.01, 0)),
+               "right_ear": ("head", (-0.08, 0.01, 0)),
+               "left_heel": ("left_ankle", (0, -0.06, -0.05)),
+               "right_heel": ("right_ankle", (0, -0.06, -0.05)),
+               "left_big_toe": ("left_foot", (-0.02, -0.02, 0.07)),
+               "right_big_toe": ("right_foot", (0.02, -0.02, 0.07))}
+    for key, (joint, off) in special.items():
+        owner[ids[key]] = idx(joint)
+        v[ids[key]] = pos[idx(joint)] + off
     reg = np.zeros((J, n_v))
-    for j in range(J):
-        ids = rng.choice(n_v, 8, replace=False)
-        reg[j, ids] = rng.dirichlet(np.ones(8))
+    reg[np.arange(J), np.arange(J)] = 1.0
     w = np.zeros((n_v, J))
-    rows = np.repeat(np.arange(n_v), 3)
-    np.add.at(w, (rows, rng.integers(0, J, 3 * n_v)), rng.dirichlet(np.ones(3), n_v).reshape(-1))
+    w[np.arange(n_v), owner] = 1.0
     posedirs = np.zeros((n_v, 3, 9 * (J - 1)))
-    posedirs[::5] = rng.normal(0, 0.01, posedirs[::5].shape)
+    posedirs[J::5] = rng.normal(0, 0.002, posedirs[J::5].shape)
+    shapedirs = rng.normal(0, 0.002, (n_v, 3, n_betas))
     kintree = np.stack([np.array(SMPLX_PARENTS) % 2 ** 32, np.arange(J)]).astype(np.int64)
     np.savez(path, v_template=v, f=rng.integers(0, n_v, (n_f, 3)).astype(np.int32),
-             shapedirs=rng.normal(0, 0.01, (n_v, 3, n_betas)), posedirs=posedirs,
-             J_regressor=reg, weights=w, kintree_table=kintree,
-             hands_componentsl=np.eye(45), hands_componentsr=np.eye(45),
+             shapedirs=shapedirs, posedirs=posedirs, J_regressor=reg, weights=w,
+             kintree_table=kintree, hands_componentsl=np.eye(45), hands_componentsr=np.eye(45),
              hands_meanl=rng.normal(0, 0.2, 45), hands_meanr=rng.normal(0, 0.2, 45),
              lmk_faces_idx=rng.integers(0, n_f, 51),
              lmk_bary_coords=rng.dirichlet(np.ones(3), 51))
@@ -269,13 +326,15 @@ def test_smplx_backend_matches_smplx(smplx_body, smplx_file):
 
 
 def test_smplx_rest_pose_is_z_up(smplx_body):
-    """The template is stretched along SMPL-X's +y (up): in our world it stands along +z."""
+    """SMPL-X is y-up facing +z; in our world the rest body stands along +z and faces -y."""
     out = smplx_body.forward(smplx_body.zero_params(1))
-    extent = out.vertices[0].std(0)
-    assert extent[2] > 3 * extent[0] and extent[2] > 3 * extent[1]
-    # Only the mean hand pose moves vertices away from the template rotated y-up -> z-up.
+    J = {n: out.joints[0, i] for i, n in enumerate(smplx_body.joint_names)}
+    assert J["head"][2] > J["pelvis"][2] + 0.5 > J["left_ankle"][2] + 1.0
+    assert J["left_foot"][1] < J["left_ankle"][1] - 0.05  # toes point to -y
+    assert J["left_wrist"][0] > 0.5 > -0.5 > J["right_wrist"][0]  # the left side is +x
     from arthoi.body.smplx_model import SmplxBody
 
+    # Only the mean hand pose moves vertices away from the template rotated y-up -> z-up.
     flat = SmplxBody(smplx_body.path, flat_hand_mean=True).forward(smplx_body.zero_params(1))
     rest = smplx_body.v_template - smplx_body.J_template[0]
     R_zup = torch.tensor([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
@@ -368,23 +427,28 @@ def test_bad_files_name_the_file(tmp_path, smplx_body):
         SmplxBody(tmp_path / "half.npz")
 
 
-def test_fit_runs_with_the_smplx_backend(smplx_body):
-    """The fit is backend-agnostic: it runs on SMPL-X (here the synthetic model, so only the
-    plumbing is checked: shapes, finiteness, a reduced 2D error)."""
+def test_fit_with_the_smplx_backend(smplx_body):
+    """The fit is backend-agnostic: on the synthetic SMPL-X humanoid, synthesised keypoints of
+    a posed body (its own rig's relaxed pose, one elbow and one knee bent) are recovered."""
     from arthoi.body.smplx_model import SMPLX_JOINT_NAMES
 
-    camera = _look_at_camera([0.5, -3.0, 1.0], [0.0, 0.0, 0.3])
-    lm = landmark_map(smplx_body)
-    p = smplx_body.zero_params(3)
-    p.transl[:, 2] = 0.3
+    rig = fit_rig(smplx_body)
+    T = 4
+    pose = torch.zeros(T, 54, 3)
+    q = rig.relaxed[None].repeat(T, 1, 1)
+    tau = torch.linspace(0, 1, T)[:, None]
+    for (slot, axis, _, _), amount in zip(rig.hinges, (1.0, 0.0, 0.0, 0.5)):
+        q[:, slot] = q[:, slot] + amount * tau * axis
+    pose[:, rig.free_index] = q
+    p = BodyParams(torch.tensor([0.0, 0.0, 0.6]).repeat(T, 1),
+                   torch.tensor([0.1, 0.0, 0.0]).repeat(T, 1), pose, smplx_body.default_shape())
     with torch.no_grad():
-        X = lm.from_output(smplx_body.forward(p, vertex_ids=lm.vertex_ids)).double().numpy()
-    kp = _synth_keypoints(camera, X)
-    from arthoi.config import BodyFitConfig
-
-    motion = fit_initial_motion(kp, camera, smplx_body,
-                                config=BodyFitConfig(iterations_global=10, iterations=30,
-                                                     floor_contact=False))
+        p.transl[:, 2] -= smplx_body.forward(p, vertex_ids=rig.sole_ids).vertices[..., 2].min()
+        lm = landmark_map(smplx_body)
+        out = smplx_body.forward(p, vertex_ids=lm.vertex_ids)
+    camera = _look_at_camera([1.0, -3.2, 1.3], [0.0, 0.0, 0.9])
+    kp = _synth_keypoints(camera, lm.from_output(out).double().numpy())
+    motion = fit_initial_motion(kp, camera, smplx_body)
     assert motion.model == "smplx" and motion.joint_names == SMPLX_JOINT_NAMES
-    assert motion.joints.shape == (3, 55, 3) and np.isfinite(motion.joints).all()
-    assert np.nanmean(motion.keypoints2d_error_px) < 10.0
+    assert _mpjpe(smplx_body, motion.joints, out.joints.numpy()) < 0.05
+    assert np.nanmean(motion.keypoints2d_error_px) < 2.0

@@ -321,6 +321,14 @@ class BodyFitConfig:
     confidence_power: float = 1.0
     """Keypoint weights are confidence ** this: above 1, MediaPipe's guesses for occluded
     limbs (confidence ~0.3-0.6) count for less against clearly visible ones."""
+    outlier_neighbours: int = 9
+    """False-detection check: each detection is compared with this many detections nearest in
+    time (itself included)."""
+    outlier_shift: float = 0.5
+    """A detection whose centre lies farther than this many body heights from theirs is
+    dropped (and the frame filled in)."""
+    outlier_scale: float = 1.5
+    """A detection whose 2D height differs from theirs by more than this factor is dropped."""
     interpolated_confidence: float = 0.2
     """Weight factor of keypoints interpolated over frames without a detection."""
     placement_window: int = 9
@@ -331,11 +339,12 @@ class BodyFitConfig:
     lbfgs_history: int = 100
     """Past steps L-BFGS keeps for its Hessian estimate."""
     iterations_global: int = 40
-    """Adam steps on root rotation and position only (the body stays relaxed)."""
+    """Optimiser steps on root rotation and position only, fitted to the leg keypoints (the
+    body stays relaxed and upright)."""
     iterations: int = 160
-    """Adam steps on everything (root, pose, shape), batched over the clip."""
+    """Optimiser steps on everything (root, pose, shape), batched over the clip."""
     learning_rate: float = 0.03
-    """Adam step size (radians / metres / shape logits); cosine-decayed to a tenth."""
+    """Adam only: step size (radians / metres / shape logits), cosine-decayed to a tenth."""
     robust_sigma: float = 0.03
     """Scale of the Geman-McClure reprojection loss, as a fraction of the image height
     (7.7 px at 256 px): errors well beyond it stop pulling."""
@@ -346,13 +355,14 @@ class BodyFitConfig:
     w_bones: float = 1.0
     """Weight of the bone directions against MediaPipe's 3D world landmarks."""
     w_floor_penetration: float = 100.0
-    """Weight of landmarks below the floor (squared metres)."""
+    """Weight of landmarks and sole points below the floor (squared metres)."""
     floor_contact: bool = True
-    """The person stands: the lowest foot landmark of each frame is pulled onto the floor."""
+    """The person stands: the lowest sole point of each frame is pulled onto the floor (also
+    assumed by the initial placement)."""
     w_floor_contact: float = 20.0
     """Weight of that contact (squared metres)."""
     floor_softmin: float = 0.01
-    """Temperature (metres) of the soft minimum that picks the lowest foot landmark."""
+    """Temperature (metres) of the softmax weighting that picks the lowest sole points."""
     fit_shape: bool = True
     """Estimate one body shape for the clip (else the model's mean shape)."""
     w_shape: float = 0.01
@@ -394,6 +404,9 @@ class BodyFitConfig:
                      "interpolated_confidence"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ArthoiError(f"body_fit.{name} must be in [0, 1]")
+        if self.outlier_neighbours < 1 or self.outlier_shift <= 0 or self.outlier_scale <= 1:
+            raise ArthoiError("body_fit.outlier_neighbours must be >= 1, outlier_shift > 0 and "
+                              "outlier_scale > 1")
         if self.learning_rate <= 0 or self.floor_softmin <= 0 or self.shape_sigma <= 0:
             raise ArthoiError("body_fit.learning_rate, floor_softmin and shape_sigma must be > 0")
 

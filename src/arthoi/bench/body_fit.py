@@ -16,6 +16,7 @@ Reads each scene's gt/ (benchmarks may; the reconstruction never does).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -133,7 +134,8 @@ def calibrate(scene_dirs: list[Path], body: BodyModel, cache_dir: Path | None = 
         gt, params = _gt(Path(d))
         with torch.no_grad():
             out = body.forward(params, vertex_ids=lm.vertex_ids)
-            base = lm.apply(out.joints, out.vertices).double().numpy()  # without offsets
+            base = dataclasses.replace(lm, offsets=torch.zeros_like(lm.offsets)).apply(
+                out.joints, out.vertices).double().numpy()  # the map without its offsets
             frames = out.joint_frames.double().numpy()
         for li, name in enumerate(LANDMARK_NAMES):
             ok = kp.detected & (kp.confidence[:, li] >= min_confidence)
@@ -230,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
             o = r["offset_body"]
             print(f"{name:18s} {r['n']:5d} {r['dx']:6.2f} {r['dy']:6.2f} {r['err_before']:5.2f} "
                   f"{r['err_after']:5.2f}  ({o[0]:+.3f}, {o[1]:+.3f}, {o[2]:+.3f})  {r['carrier']}")
-        print("\n# keypoints._ANNY_OFFSETS (landmark: (carrier joint, rest-pose body axes, metres))")
+        print("\n# keypoints._ANNY_OFFSETS "
+              "(landmark: (carrier joint, rest-pose body axes, metres))")
         for name, r in res.items():
             o = r["offset_body"]
             print(f'    "{name}": ("{r["carrier"]}", ({o[0]:+.3f}, {o[1]:+.3f}, {o[2]:+.3f})),')

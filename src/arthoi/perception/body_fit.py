@@ -17,8 +17,9 @@ The optimisation starts from a robust per-clip placement: each frame's heading f
 shoulder lines of MediaPipe's world landmarks (upright on the floor), the body's scale and each
 frame's position from one linear least-squares reprojection of the rest-pose landmarks under the
 floor constraint, median-filtered over time; a first stage then fits the root to the legs alone.
-Frames without a detection are interpolated from their neighbours, fitted with a low weight, and
-flagged in :attr:`InitialMotion.interpolated`.
+Frames without a detection, or whose detection is inconsistent with the rest of the clip (a
+false detection elsewhere in the image), are interpolated from their neighbours, fitted with a
+low weight, and flagged in :attr:`InitialMotion.interpolated`.
 
 Frames: world z-up (metres), OpenCV camera (``T_cw`` world-to-camera), pixels with centres at
 integer (x=col, y=row).
@@ -61,7 +62,8 @@ class InitialMotion:
         keypoints2d_error_px: [T] mean distance (pixels) between the fitted model's projected
             landmarks and the keypoints it was fitted to (confident body landmarks); NaN where
             there were none (e.g. an imported motion).
-        interpolated: [T] bool, the frame had no detection and was filled from its neighbours.
+        interpolated: [T] bool, the frame had no (trusted) detection and was filled from its
+            neighbours.
         model: body model name ("anny", "smplx").
         source: what produced it ("mediapipe", "gvhmr").
         timings: seconds spent per stage.
@@ -258,16 +260,53 @@ def _interp_time(a: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return out.reshape(a.shape)
 
 
-def fill_missing(keypoints: Keypoints, min_confidence: float, interpolated_confidence: float):
+def reject_false_detections(keypoints: Keypoints, neighbours: int = 9, max_shift: float = 0.5,
+                            max_scale: float = 1.5) -> np.ndarray:
+    """[T] bool: detections that are consistent with the clip (False where rejected or missing).
+
+    MediaPipe sometimes "finds" the person on another object for a few frames. A detection is
+    rejected when its centre (median of its confident keypoints) lies more than ``max_shift``
+    body heights from the median centre of the ``neighbours`` detections nearest in time
+    (itself included), or its 2D height differs from theirs by more than ``max_scale`` times.
+    Nearest detections, not a fixed window: a burst of false frames amid missed ones is
+    judged against the real person's frames around it.
+    """
+    det = np.asarray(keypoints.detected, bool) & np.isfinite(keypoints.uv).all(axis=(1, 2))
+    idx = np.nonzero(det)[0]
+    if len(idx) < 3:
+        return det
+    centre = np.zeros((len(idx), 2))
+    height = np.zeros(len(idx))
+    for k, t in enumerate(idx):
+        ok = keypoints.confidence[t] >= 0.5
+        pts = keypoints.uv[t, ok] if ok.sum() >= 4 else keypoints.uv[t]
+        centre[k] = np.median(pts, axis=0)
+        height[k] = max(float(np.ptp(pts[:, 1])), 1.0)
+    keep = det.copy()
+    n = min(neighbours, len(idx))
+    for k, t in enumerate(idx):
+        near = np.argsort(np.abs(idx - t), kind="stable")[:n]
+        c, h = np.median(centre[near], axis=0), np.median(height[near])
+        if (np.linalg.norm(centre[k] - c) > max_shift * h
+                or not 1.0 / max_scale <= height[k] / h <= max_scale):
+            keep[t] = False
+    return keep
+
+
+def fill_missing(keypoints: Keypoints, min_confidence: float, interpolated_confidence: float,
+                 detected: np.ndarray | None = None):
     """Interpolate frames without a detection from the nearest detected frames.
 
+    Args:
+        detected: [T] the detections to trust (default: ``keypoints.detected``).
     Returns:
         uv [T, 33, 2]; confidence [T, 33], zero below ``min_confidence`` and scaled by
         ``interpolated_confidence`` on filled frames; world [T, 33, 3]; interpolated [T] bool.
     Raises:
         ArthoiError: when no frame has a detection.
     """
-    det = np.asarray(keypoints.detected, bool) & np.isfinite(keypoints.uv).all(axis=(1, 2))
+    det = np.asarray(keypoints.detected if detected is None else detected, bool)
+    det = det & np.isfinite(keypoints.uv).all(axis=(1, 2))
     if not det.any():
         raise ArthoiError("no person detected in any frame; cannot fit the body")
     uv, conf, world = keypoints.uv, keypoints.confidence, keypoints.world
@@ -404,6 +443,9 @@ def initial_placement(uv: np.ndarray, conf: np.ndarray, world: np.ndarray, rest_
         sw = np.sqrt(w)
         sol = np.append(np.linalg.lstsq(A2 * sw[:, None], b2 * sw, rcond=None)[0], s)
     ycam = sol[:-1].reshape(T, 3)
+    if np.median(ycam[:, 2]) <= 0.1:
+        raise ArthoiError("cannot place the body in front of the camera from the keypoints; "
+                          "check the camera (K, T_cw) and the floor of the scene")
     cs = _median_filter((ycam - t_cw) @ R_wc.T, window)
     go = roma.rotmat_to_rotvec(torch.tensor(rots)).numpy()
     return go, cs + root_rest * s, s
@@ -470,9 +512,10 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
                           f"{camera.width}x{camera.height}")
     timings = {}
     t0 = time.perf_counter()
-    torch.manual_seed(0)
+    trusted = reject_false_detections(keypoints, cfg.outlier_neighbours, cfg.outlier_shift,
+                                      cfg.outlier_scale)
     uv_np, conf_np, world_np, interpolated = fill_missing(
-        keypoints, cfg.min_landmark_confidence, cfg.interpolated_confidence)
+        keypoints, cfg.min_landmark_confidence, cfg.interpolated_confidence, trusted)
     T = keypoints.num_frames
     rig = fit_rig(body)
     lmap = landmark_map(body)
@@ -515,7 +558,8 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
     world = f32(np.nan_to_num(world_np))
     mp_dir = world[:, bi[:, 1]] - world[:, bi[:, 0]]
     mp_dir = mp_dir / mp_dir.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-    w_bone = torch.minimum(f32(conf_np)[:, bi[:, 0]], f32(conf_np)[:, bi[:, 1]]) ** cfg.confidence_power
+    conf_t = f32(conf_np)
+    w_bone = torch.minimum(conf_t[:, bi[:, 0]], conf_t[:, bi[:, 1]]) ** cfg.confidence_power
     w_bone = torch.where(f32(np.isfinite(world_np).all(-1))[:, bi].min(-1).values > 0, w_bone,
                          torch.zeros_like(w_bone))
 
@@ -609,7 +653,8 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
             return loss
 
         if cfg.optimizer == "lbfgs":
-            opt = torch.optim.LBFGS(variables, lr=1.0, max_iter=iters, history_size=cfg.lbfgs_history,
+            opt = torch.optim.LBFGS(variables, lr=1.0, max_iter=iters,
+                                    history_size=cfg.lbfgs_history,
                                     line_search_fn="strong_wolfe", tolerance_grad=1e-9,
                                     tolerance_change=1e-12)
             if iters:

@@ -3,14 +3,18 @@
 Detection: MediaPipe Pose 0.10.21 with its bundled "full" model (``model_complexity=1``), in video
 mode (landmarks are tracked from frame to frame). MediaPipe reports x, y normalised so that a pixel
 centre (row i, col j) sits at ((j + 0.5) / W, (i + 0.5) / H); we return OpenCV pixel coordinates,
-where that centre is (x=j, y=i): ``u = x * W - 0.5``, ``v = y * H - 0.5``.
+where that centre is (x=j, y=i): ``u = x * W - 0.5``, ``v = y * H - 0.5``. Checked by mirroring:
+on mirrored frames u + u' = W - 1 holds to 0.1 px (254.90 +- 0.04 at W = 256; the other
+convention would give W - 2).
 
 Correspondence: :func:`landmark_map` writes each of the 33 landmarks as a fixed blend of body-model
-joints and surface vertices (weights summing to 1), so the fitted model's keypoints are a linear
-function of its posed joints and a handful of skinned vertices. The definitions were checked
-against rendered Anny bodies (``arthoi.bench.body_fit``): MediaPipe's "hip" sits below and outside
-the skeleton's hip joint, its "shoulder" on the outside of the shoulder, its "heel" and "foot
-index" on the sole, so those landmarks blend joints with surface points.
+joints and surface vertices plus an offset carried by one joint's frame, so the fitted model's
+keypoints are a smooth function of its posed joints and a handful of skinned vertices. Limb
+landmarks start at the skeleton joint (shoulder = upper-arm head, hip = thigh head, ...), face,
+heel and toe landmarks at surface vertices; the offsets (``_ANNY_OFFSETS``) move each to where
+MediaPipe puts it on rendered Anny bodies (measured by ``arthoi.bench.body_fit calibrate``):
+MediaPipe's hips sit below and in front of the hip joints, its knees and ankles above the joint
+heads, its heels above the back of the sole.
 """
 
 from __future__ import annotations
@@ -165,10 +169,48 @@ class LandmarkMap:
         return self.apply(out.joints, out.vertices, out.joint_frames)
 
 
-# Landmark offsets of Anny, in the rest pose's body axes (x = the person's left, y = backwards,
-# z = up; metres), measured against MediaPipe on rendered Anny bodies (``arthoi.bench.body_fit
-# calibrate``) and carried by the named joint.
-_ANNY_OFFSETS: dict[str, tuple[str, tuple[float, float, float]]] = {}
+# Landmark offsets of Anny: landmark -> (carrier joint, offset in the rest pose's body axes:
+# x = the person's left, y = backwards, z = up; metres). Measured with ``python -m
+# arthoi.bench.body_fit calibrate`` against MediaPipe 0.10.21 on four generated scenes (cabinet,
+# microwave, washing machine, box; seeds 101-104, 32 frames, 256 px, none of them the benchmark
+# scenes), left and right pooled by mirror symmetry. MediaPipe's hips sit ~3 cm below and in
+# front of Anny's hip joints, its knees and ankles ~2-3 cm above the joint heads, its heel above
+# and behind the back of the sole; its shoulders ~3 cm inside the upper-arm heads.
+_ANNY_OFFSETS: dict[str, tuple[str, tuple[float, float, float]]] = {
+    "nose": ("head", (-0.000, +0.015, +0.008)),
+    "left_eye_inner": ("head", (+0.001, +0.017, -0.010)),
+    "right_eye_inner": ("head", (-0.001, +0.017, -0.010)),
+    "left_eye": ("head", (-0.008, +0.016, -0.009)),
+    "right_eye": ("head", (+0.008, +0.016, -0.009)),
+    "left_eye_outer": ("head", (-0.015, +0.013, -0.004)),
+    "right_eye_outer": ("head", (+0.015, +0.013, -0.004)),
+    "left_ear": ("head", (-0.050, -0.046, -0.003)),
+    "right_ear": ("head", (+0.050, -0.046, -0.003)),
+    "mouth_left": ("head", (-0.002, +0.015, +0.012)),
+    "mouth_right": ("head", (+0.002, +0.015, +0.012)),
+    "left_shoulder": ("upperarm01.L", (-0.028, +0.001, +0.008)),
+    "right_shoulder": ("upperarm01.R", (+0.028, +0.001, +0.008)),
+    "left_elbow": ("lowerarm01.L", (-0.023, -0.020, +0.019)),
+    "right_elbow": ("lowerarm01.R", (+0.023, -0.020, +0.019)),
+    "left_wrist": ("wrist.L", (-0.009, -0.007, -0.005)),
+    "right_wrist": ("wrist.R", (+0.009, -0.007, -0.005)),
+    "left_pinky": ("finger5-1.L", (-0.027, -0.001, +0.018)),
+    "right_pinky": ("finger5-1.R", (+0.027, -0.001, +0.018)),
+    "left_index": ("finger2-1.L", (-0.019, +0.028, -0.002)),
+    "right_index": ("finger2-1.R", (+0.019, +0.028, -0.002)),
+    "left_thumb": ("finger1-2.L", (+0.011, +0.008, -0.017)),
+    "right_thumb": ("finger1-2.R", (-0.011, +0.008, -0.017)),
+    "left_hip": ("root", (-0.001, -0.027, -0.028)),
+    "right_hip": ("root", (+0.001, -0.027, -0.028)),
+    "left_knee": ("lowerleg01.L", (-0.024, +0.003, +0.017)),
+    "right_knee": ("lowerleg01.R", (+0.024, +0.003, +0.017)),
+    "left_ankle": ("foot.L", (+0.003, -0.008, +0.032)),
+    "right_ankle": ("foot.R", (-0.003, -0.008, +0.032)),
+    "left_heel": ("foot.L", (+0.015, -0.020, +0.028)),
+    "right_heel": ("foot.R", (-0.015, -0.020, +0.028)),
+    "left_foot_index": ("foot.L", (-0.003, +0.021, +0.003)),
+    "right_foot_index": ("foot.R", (+0.003, +0.021, +0.003)),
+}
 
 
 def landmark_map(body: BodyModel) -> LandmarkMap:
@@ -318,8 +360,8 @@ def anny_surface_points(body: BodyModel) -> dict[str, int]:
                                      V[:, 1])
         pts[f"eye_outer.{s}"] = pick(near & (np.abs(V[:, 0] - (e[0] + sgn * 0.018)) < 0.005),
                                      V[:, 1])
-        pts[f"ear.{s}"] = pick(head & (np.abs(V[:, 2] - e[2]) < 0.02) & (np.abs(V[:, 1] - e[1] - 0.07) < 0.03),
-                               -sgn * V[:, 0])
+        behind = np.abs(V[:, 1] - e[1] - 0.07) < 0.03  # ears sit ~7 cm behind the eyes
+        pts[f"ear.{s}"] = pick(head & (np.abs(V[:, 2] - e[2]) < 0.02) & behind, -sgn * V[:, 0])
         mouth_z = V[pts["nose"], 2] - 0.035
         pts[f"mouth.{s}"] = pick(head & (np.abs(V[:, 2] - mouth_z) < 0.006)
                                  & (np.abs(V[:, 0] - sgn * 0.022) < 0.006), V[:, 1])

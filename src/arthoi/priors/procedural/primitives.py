@@ -230,9 +230,11 @@ class Collider:
                     xl = (inv[:, :3, :3] @ pts[..., None])[..., 0] + inv[:, :3, 3]
                 else:
                     xl = pts @ inv[:3, :3].T + inv[:3, 3]
-                keep = torch.nonzero(local_sdf(p.kind, self.sizes[i], xl) < radius)[:, 0]
-                if len(keep) > max_pairs:  # bound the cost when a body sweeps through a part
-                    keep = keep[torch.randperm(len(keep))[:max_pairs]]
+                sd = local_sdf(p.kind, self.sizes[i], xl)
+                keep = torch.nonzero(sd < radius)[:, 0]
+                if len(keep) > max_pairs:  # bound the cost when a body sweeps through a part:
+                    # the deepest pairs matter most (and no random state is involved)
+                    keep = keep[torch.topk(-sd[keep], max_pairs).indices.sort().values]
                 pairs.append((t[keep], v[keep]) if len(keep) else None)
         return pairs
 
