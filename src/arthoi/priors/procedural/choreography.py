@@ -340,6 +340,9 @@ class MotionSolver:
         self.w_head = 5.0
         self.repairs, self.repair_iterations, self.repair_threshold = 2, 40, 0.02
         self.polish_iterations = 30
+        # Palm-centre distance to its grasp point below which the hand holds the part while the
+        # solver re-times the motion; None leaves that to the generator's exact check.
+        self.touch_tolerance = None
         self.free_fraction = 0.5
         self.debug = {}
 
@@ -532,12 +535,21 @@ class MotionSolver:
             sched.step()
         # The part follows the hands as solved (the arc they could reach); targets and part
         # poses follow, so the polish below sees the motion the video will show.
+        def retime(new_tl: Timeline) -> torch.Tensor:
+            tgt.update({s: tuple(torch.tensor(a, dtype=torch.float32) for a in vals)
+                        for s, vals in _hand_targets(self.obj, new_tl, rest_palm).items()})
+            state["refresh"] = True
+            return torch.tensor(np.stack([self.obj.part_pose(s) for s in new_tl.states]),
+                                dtype=torch.float32)
+
         tl = follow_hand(self.obj, tl, {k: p.numpy() for k, p in palms().items()})
-        targets = _hand_targets(self.obj, tl, rest_palm)
-        tgt.update({s: tuple(torch.tensor(a, dtype=torch.float32) for a in vals)
-                    for s, vals in targets.items()})
-        part_poses = torch.tensor(np.stack([self.obj.part_pose(s) for s in tl.states]),
-                                  dtype=torch.float32)
+        part_poses = retime(tl)
+        # Where a hand still misses the handle the part waits for it (hold_untouched), and the
+        # body is polished against that final motion, not the scripted one.
+        if self.touch_tolerance is not None:
+            tl = replace(tl, states=hold_untouched(
+                tl.states, tl.contact & (palm_errors() <= self.touch_tolerance)))
+            part_poses = retime(tl)
         # Repair: frames stuck in a poor local minimum (the hand caught on the wrong side of
         # the moving part) restart from their good neighbours' interpolated pose.
         for _ in range(self.repairs):

@@ -233,8 +233,9 @@ class Collider:
                 sd = local_sdf(p.kind, self.sizes[i], xl)
                 keep = torch.nonzero(sd < radius)[:, 0]
                 if len(keep) > max_pairs:  # bound the cost when a body sweeps through a part:
-                    # the deepest pairs matter most (and no random state is involved)
-                    keep = keep[torch.topk(-sd[keep], max_pairs).indices.sort().values]
+                    # a uniform subsample, from a local generator (no global random state)
+                    g = torch.Generator().manual_seed(len(keep))
+                    keep = keep[torch.randperm(len(keep), generator=g)[:max_pairs]]
                 pairs.append((t[keep], v[keep]) if len(keep) else None)
         return pairs
 
