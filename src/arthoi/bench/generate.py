@@ -33,7 +33,7 @@ def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=
     cfg = GenerateConfig(frames=frames, size=size)
     header = (f"{'category':16s} {'seed':>4s} {'time s':>7s} {'pose det %':>10s} "
               f"{'part-mask %':>11s} {'hand-handle cm':>14s} {'undriven':>8s} {'penetr. cm':>10s} "
-              f"{'ok':>3s}")
+              f"{'achieved %':>10s} {'ok':>3s}")
     print(header)
     print("-" * len(header))
     with tempfile.TemporaryDirectory() as tmp:
@@ -46,7 +46,8 @@ def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=
                 rate, _ = pose_detection_rate(read_video(out / "video.mp4"))
                 gt = check_ground_truth(out)
                 row = {"category": cat, "seed": seed, "seconds": dt, "pose_detection": rate,
-                       **gt, "timings": res.timings}
+                       **gt, "achieved_motion_fraction": res.quality["achieved_motion_fraction"],
+                       "timings": res.timings}
                 rows.append(row)
                 if sheets_dir:
                     import shutil
@@ -56,7 +57,8 @@ def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=
                 print(f"{cat:16s} {seed:4d} {dt:7.1f} {100 * rate:10.1f} "
                       f"{100 * gt['part_mask_inside']:11.1f} "
                       f"{100 * gt['max_hand_handle_distance_m']:14.2f} {gt['undriven_frames']:8d} "
-                      f"{100 * gt['max_penetration_m']:10.2f} {'yes' if gt['ok'] else 'no':>3s}",
+                      f"{100 * gt['max_penetration_m']:10.2f} "
+                      f"{100 * row['achieved_motion_fraction']:10.1f} {'yes' if gt['ok'] else 'no':>3s}",
                       flush=True)
     secs = np.array([r["seconds"] for r in rows])
     det = np.array([r["pose_detection"] for r in rows])
