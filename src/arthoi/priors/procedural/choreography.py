@@ -339,7 +339,7 @@ class MotionSolver:
         self.w_collision, self.margin, self.hand_margin = 20000.0, 0.01, 0.003
         self.w_head = 5.0
         self.repairs, self.repair_iterations, self.repair_threshold = 2, 40, 0.02
-        self.polish_iterations = 30
+        self.polish_iterations = 60
         # Palm-centre distance to its grasp point below which the hand holds the part while the
         # solver re-times the motion; None leaves that to the generator's exact check.
         self.touch_tolerance = None
@@ -425,6 +425,7 @@ class MotionSolver:
         opt = torch.optim.Adam([x for k, x in v.items() if k not in idle], lr=self.lr)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iters, eta_min=self.lr * 0.1)
         state = {"refresh": True, "active": None, "collide": False}
+        free = torch.as_tensor(~tl.contact)  # frames where no hand holds the part
         idx = self.names.index
         def closure():
             opt.zero_grad()
@@ -468,14 +469,18 @@ class MotionSolver:
                 state["active"] = (
                     self.collider.near_pairs(cv[:, ~hand_t], part_poses, 0.05),
                     self.collider.near_pairs(cv[:, hand_t], part_poses, 0.05,
-                                             skip=self.is_handle))
+                                             skip=self.is_handle),
+                    self.collider.near_pairs(cv[free][:, hand_t], part_poses[free], 0.05))
                 state["refresh"] = False
             if state["collide"]:
                 loss = loss + self.w_collision * (
                     self.collider.penalty(cv[:, ~hand_t], part_poses, state["active"][0],
                                           self.margin)
                     + self.w_hand_collision / self.w_collision * self.collider.penalty(
-                        cv[:, hand_t], part_poses, state["active"][1], self.hand_margin))
+                        cv[:, hand_t], part_poses, state["active"][1], self.hand_margin)
+                    # A hand that holds nothing keeps the body's berth from every surface.
+                    + self.collider.penalty(cv[free][:, hand_t], part_poses[free],
+                                            state["active"][2], self.margin))
             loss = loss + 3000.0 * (torch.relu(-cv[..., 2]) ** 2).sum()
             # Posture priors.
             for name in _FULL:
