@@ -91,3 +91,26 @@ def test_object_view_matches_the_rendered_video(small_scene):
         mine = view.mask()[k] & ~person
         assert (mine & gt).sum() / (mine | gt).sum() > 0.85
         assert np.isfinite(view.depth[k][mine & gt]).all()
+
+
+def test_observe_runs_without_ground_truth(small_scene, tmp_path):
+    """The observation step reads the scene, never gt/: it runs the same with gt/ deleted, and
+    a second call is served from priors/."""
+    import shutil
+
+    from arthoi.perception.observe import observe
+    from arthoi.scene.format import load_scene
+
+    copy = tmp_path / "nogt"
+    shutil.copytree(small_scene.root, copy, ignore=shutil.ignore_patterns("priors"))
+    shutil.rmtree(copy / "gt")
+    obs = observe(load_scene(copy))
+    T = len(obs.frames)
+    assert obs.tracks.num_frames == T and len(obs.tracks) > 50
+    assert obs.human_masks.shape[0] == T and obs.human_masks.any()
+    assert obs.motion is not None and obs.motion.joints.shape[0] == T
+    assert obs.object_mask.sum() > 500
+    again = observe(load_scene(copy))
+    assert all(v == 0.0 for k, v in again.timings.items() if k != "read_video")
+    np.testing.assert_array_equal(again.tracks.xy, obs.tracks.xy)
+    assert not (copy / "gt").exists()

@@ -79,6 +79,10 @@ class RenderOutput:
     alpha: torch.Tensor
     depth: torch.Tensor
 
+    def unbatched(self, batched: bool) -> "RenderOutput":
+        """Drop the leading camera dimension when the caller gave a single camera."""
+        return self if batched else RenderOutput(self.rgb[0], self.alpha[0], self.depth[0])
+
 
 @dataclass
 class Projection:
@@ -687,7 +691,4 @@ def _rasterize_torch(inp: _Inputs, near: float, tile: int) -> RenderOutput:
                            feats, plan)  # [C, H, W, 5]: rgb, depth, alpha
     alpha = acc[..., 4]
     rgb = acc[..., :3] + (1.0 - alpha)[..., None] * inp.background
-    out = RenderOutput(rgb=rgb, alpha=alpha, depth=acc[..., 3])
-    if not inp.batched:
-        out = RenderOutput(out.rgb[0], out.alpha[0], out.depth[0])
-    return out
+    return RenderOutput(rgb=rgb, alpha=alpha, depth=acc[..., 3]).unbatched(inp.batched)

@@ -47,7 +47,4 @@ def rasterize(inp: _Inputs, near: float) -> RenderOutput:
     alpha = alphas[..., 0]
     # Background composited here (not by gsplat) so it never leaks into the depth channel.
     rgb = renders[..., :3] + (1.0 - alpha)[..., None] * inp.background
-    out = RenderOutput(rgb=rgb, alpha=alpha, depth=renders[..., 3])
-    if not inp.batched:
-        out = RenderOutput(out.rgb[0], out.alpha[0], out.depth[0])
-    return out
+    return RenderOutput(rgb=rgb, alpha=alpha, depth=renders[..., 3]).unbatched(inp.batched)

@@ -127,6 +127,4 @@ def rasterize_gaussians_reference(means, quats, scales, opacities, colors, K, T_
         rgb = rgb + (1 - alpha)[:, None] * inp.background
         outs.append((rgb.reshape(H, W, 3), alpha.reshape(H, W), depth.reshape(H, W)))
     rgb, alpha, depth = (torch.stack(v) for v in zip(*outs))
-    if not inp.batched:
-        rgb, alpha, depth = rgb[0], alpha[0], depth[0]
-    return RenderOutput(rgb=rgb, alpha=alpha, depth=depth)
+    return RenderOutput(rgb=rgb, alpha=alpha, depth=depth).unbatched(inp.batched)

@@ -340,9 +340,6 @@ class MotionSolver:
         self.w_head = 5.0
         self.repairs, self.repair_iterations, self.repair_threshold = 2, 40, 0.02
         self.polish_iterations = 60
-        # Palm-centre distance to its grasp point below which the hand holds the part while the
-        # solver re-times the motion; None leaves that to the generator's exact check.
-        self.touch_tolerance = None
         self.free_fraction = 0.5
         self.debug = {}
 
@@ -549,12 +546,6 @@ class MotionSolver:
 
         tl = follow_hand(self.obj, tl, {k: p.numpy() for k, p in palms().items()})
         part_poses = retime(tl)
-        # Where a hand still misses the handle the part waits for it (hold_untouched), and the
-        # body is polished against that final motion, not the scripted one.
-        if self.touch_tolerance is not None:
-            tl = replace(tl, states=hold_untouched(
-                tl.states, tl.contact & (palm_errors() <= self.touch_tolerance)))
-            part_poses = retime(tl)
         # Repair: frames stuck in a poor local minimum (the hand caught on the wrong side of
         # the moving part) restart from their good neighbours' interpolated pose.
         for _ in range(self.repairs):
