@@ -357,3 +357,27 @@ def test_gsplat_parity():
     out = rasterize_gaussians(**dict(sc, means=means), background=bg, backend="gsplat")
     (g,) = torch.autograd.grad(out.rgb.sum(), means)
     assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+def test_extra_features_composite_like_colour():
+    """Features given as extra channels equal the same values rendered as colour, and their
+    gradients reach the features and the geometry."""
+    sc = _scene(n=80)
+    feats = torch.rand(len(sc["means"]), 5, dtype=torch.float64,
+                       generator=torch.Generator().manual_seed(3))
+    out = rasterize_gaussians(**sc, features=feats)
+    for k in (0, 2):
+        as_colour = rasterize_gaussians(**{**sc, "colors": feats[:, k:k + 3]})
+        torch.testing.assert_close(out.features[..., k:k + 3], as_colour.rgb)
+    torch.testing.assert_close(out.rgb, rasterize_gaussians(**sc).rgb)
+    f = feats.clone().requires_grad_()
+    m = sc["means"].clone().requires_grad_()
+    o = rasterize_gaussians(**{**sc, "means": m}, features=f)
+    o.features.sum().backward()
+    ref_f = f.detach().clone().requires_grad_()
+    r = rasterize_gaussians(**{**sc, "colors": ref_f[:, :3]})
+    r.rgb.sum().backward()
+    torch.testing.assert_close(f.grad[:, :3], ref_f.grad[:, :3])
+    assert m.grad.abs().sum() > 0
+    with pytest.raises(ShapeError):
+        rasterize_gaussians(**sc, features=feats[:-1])

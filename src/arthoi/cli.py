@@ -51,6 +51,14 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from arthoi.config import load_config
+    from arthoi.run import run_scene
+
+    run_scene(args.scene, args.out, load_config(args.config), use_cache=not args.no_cache)
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what == "generate":
         from arthoi.bench.generate import run_generate_bench
@@ -62,6 +70,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from arthoi.bench.raster import run_raster_bench
 
         return run_raster_bench(json_path=args.json)
+    if args.what == "stage1":
+        from arthoi.bench.stage1 import run_stage1_bench
+
+        return run_stage1_bench(args.suite, ablations=args.ablations, json_path=args.json,
+                                scenes_dir=args.scenes)
     if args.what == "perception":
         from arthoi.bench.perception import run_perception_bench
 
@@ -93,8 +106,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=_cmd_demo)
 
+    r = sub.add_parser("run", help="reconstruct a scene folder into a run folder")
+    r.add_argument("scene", help="scene folder (scene.json, video, object/)")
+    r.add_argument("--out", required=True, help="run folder to write (replaced when complete)")
+    r.add_argument("--config", help="JSON or TOML file of config sections (see config.py)")
+    r.add_argument("--no-cache", action="store_true",
+                   help="recompute the observations instead of reusing the scene's priors/")
+    r.set_defaults(func=_cmd_run)
+
     b = sub.add_parser("bench", help="benchmarks that print figures")
-    b.add_argument("what", choices=["generate", "raster", "perception"])
+    b.add_argument("what", choices=["generate", "raster", "perception", "stage1"])
     b.add_argument("--json", help="also write the results to this JSON file")
     b.add_argument("--frames", type=int, default=48)
     b.add_argument("--size", type=int, default=256)
@@ -103,7 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--sheets", help="generate: copy each scene's contact sheet into this folder")
     b.add_argument("--suite", default="smoke",
                    help="perception: scene suite (smoke: one seed per category; standard: two)")
-    b.add_argument("--scenes", help="perception: folder of the suite's generated scenes "
+    b.add_argument("--ablations", action="store_true",
+                   help="stage1: also run without binding, tracking and rendering losses")
+    b.add_argument("--scenes", help="perception, stage1: folder of the suite's generated scenes "
                                     "(default bench-scenes/SUITE; made once, then reused)")
     b.set_defaults(func=_cmd_bench)
     return p

@@ -423,12 +423,128 @@ class Stage1Config:
     moving_state_frac: float = 0.1
     """Frames whose dynamic tracks have moved by at least this fraction of their largest
     displacement count as frames where the part has moved (dense masks are made there)."""
+    min_dynamic_tracks: int = 6
+    """Fewer dynamic tracks than this: the video shows no motion of the object (an error)."""
+    free_static_fraction: float = 0.05
+    """When fewer than this fraction of the object's tracks stay static, the whole object
+    moves: a free rigid body (no static part to hinge on)."""
+
+    # Back-projection of the part masks onto the Gaussians (SPEC §3.2.3).
+    visibility_tolerance_m: float = 0.015
+    """A Gaussian is visible in a frame when its depth is within this of the rendered depth
+    (thinner than a door panel, so a panel's back face does not vote)."""
+    vote_frames: int = 12
+    """Frames (evenly spread over those where the part has moved, plus frame 0) that vote."""
+    vote_min_shift_px: float = 2.0
+    """A moved frame votes on a Gaussian only where the part's motion shifts its image by at
+    least this (near the hinge both hypotheses land on the same pixel)."""
+    depth_scale_factor: float = 0.35
+    """The depth maps of the visibility tests render the Gaussians shrunk by this factor
+    (wide splats seen at a grazing angle pull the expected depth toward the camera)."""
+    frame0_vote_weight: float = 0.25
+    """Weight of frame 0's votes against a moved frame's: before it moves, the part is hard
+    to tell from the body it closes against, and its mask is the least reliable."""
+    label_neighbours: int = 8
+    """Gaussians no frame saw take the label of this many nearest voted Gaussians (3D)."""
+
+    # Quasi-static binding (SPEC §3.2.4).
+    quasi_static_quantile: float = 0.15
+    """Dynamic tracks with the smallest displacement, this fraction, mark the hinge region."""
+    quasi_static_ratio: float = 0.5
+    """...only when their displacement is below this fraction of the median dynamic track's:
+    a sliding part has no quasi-static region, and no pairs are bound."""
+    binding_radius: float = 0.02
+    """Static partners within this fraction of the object's bounding-box diagonal."""
+    max_binding_pairs: int = 2000
+    """Pairs kept (evenly subsampled) to bound the cost."""
+
+    # Per-frame rigid motion (SPEC §3.2.5). Each term is a mean of squared residuals over the
+    # noise scale below, so 1 is "at noise level"; the lambdas weight them (SPEC's defaults).
+    w_rec: float = 1.0
+    """Weight of the rendering loss (RGB and silhouette)."""
+    w_binding: float = 10.0
+    """lambda_a, the quasi-static binding."""
+    w_tracks: float = 1.0
+    """lambda_tr, the dynamic tracks' reprojection."""
+    w_smooth: float = 0.1
+    """lambda_s, frame-to-frame change of the motion parameters."""
+    use_rendering: bool = True
+    """Ablation switch: False drops L_rec."""
+    use_binding: bool = True
+    """Ablation switch: False drops L_a."""
+    use_tracking: bool = True
+    """Ablation switch: False drops L_tr (the first solve then starts from the previous
+    frame and the rendering loss does all the work)."""
+    track_sigma: float = 0.003
+    """Noise scale of a track's reprojection error, fraction of the image diagonal (~1 px)."""
+    track_robust: float = 3.0
+    """Reprojection errors beyond this many sigmas count linearly (Huber)."""
+    rgb_sigma: float = 0.1
+    """Noise scale of the L1 colour error (colour in [0, 1])."""
+    silhouette_sigma: float = 0.1
+    """Noise scale of the moving part's silhouette error."""
+    binding_sigma_m: float = 0.005
+    """Noise scale of a bound pair's change of length."""
+    smooth_sigma_rad: float = 0.02
+    """Noise scale of the part's rotation change between frames."""
+    smooth_sigma_m: float = 0.01
+    """Noise scale of its translation change between frames."""
+    track_iterations: int = 25
+    """L-BFGS steps per frame on the render-free terms (tracks, binding, smoothness)."""
+    bundle_iterations: int = 100
+    """L-BFGS steps of the bundle adjustment of the tracks' 3D points with the motion (0: the
+    points stay where frame 0's rendered depth puts them)."""
+    depth_prior_m: float = 0.03
+    """Prior scale (metres) of a track point's move along its ray in that adjustment."""
+    render_iterations: int = 8
+    """Adam steps per frame on the whole loss, with the rasteriser."""
+    render_lr: float = 0.004
+    """Adam step (radians and metres) of those steps."""
+    render_max_side: int = 256
+    """The rendering loss is evaluated on the object's crop at most this many pixels wide."""
+    human_margin_px: int = 2
+    """Human mask dilation (pixels) excluded from the rendering loss."""
+
+    # Joint fit (SPEC §3.2.6).
+    prismatic_max_rotation_deg: float = 4.0
+    """A part whose largest rotation stays below this slides (prismatic) rather than turns."""
+    max_joint_residual: float = 0.05
+    """Largest RMS distance between the per-frame motion and the best single joint, fraction
+    of the part's bounding-box diagonal; beyond it no one joint explains the motion (error)."""
+    joint_iterations: int = 40
+    """Adam steps re-optimising the joint's own parameters over the whole clip."""
+    joint_render_frames: int = 4
+    """Frames rendered per such step (a different spread each step)."""
+    joint_lr: float = 0.003
+    """Adam step of the joint parameters."""
 
     def validate(self) -> None:
         if not 0 < self.tau_f < 0.5:
             raise ArthoiError(f"stage1.tau_f must be in (0, 0.5), got {self.tau_f}")
         if self.min_visible_frames < 2:
             raise ArthoiError("stage1.min_visible_frames must be >= 2")
+        if self.min_dynamic_tracks < 3:
+            raise ArthoiError("stage1.min_dynamic_tracks must be >= 3")
+        for name in ("free_static_fraction", "quasi_static_quantile", "quasi_static_ratio",
+                     "binding_radius", "moving_state_frac", "max_joint_residual"):
+            if not 0 < getattr(self, name) < 1:
+                raise ArthoiError(f"stage1.{name} must be in (0, 1), got {getattr(self, name)}")
+        for name in ("visibility_tolerance_m", "track_sigma", "track_robust", "rgb_sigma",
+                     "silhouette_sigma", "binding_sigma_m", "smooth_sigma_rad",
+                     "smooth_sigma_m", "render_lr", "joint_lr", "prismatic_max_rotation_deg"):
+            if not getattr(self, name) > 0:
+                raise ArthoiError(f"stage1.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("w_rec", "w_binding", "w_tracks", "w_smooth"):
+            if getattr(self, name) < 0:
+                raise ArthoiError(f"stage1.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("vote_frames", "label_neighbours", "max_binding_pairs", "render_max_side",
+                     "joint_render_frames"):
+            if getattr(self, name) < 1:
+                raise ArthoiError(f"stage1.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("track_iterations", "render_iterations", "joint_iterations",
+                     "human_margin_px"):
+            if getattr(self, name) < 0:
+                raise ArthoiError(f"stage1.{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass
@@ -443,3 +559,65 @@ class Config:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "config") -> "Config":
+        """Build a config from nested sections (as :meth:`to_dict` writes); unknown sections
+        or keys, and values of the wrong kind, are errors naming them."""
+        import dataclasses
+
+        if not isinstance(data, dict):
+            raise ArthoiError(f"{source}: expected a mapping of sections")
+        out = cls()
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for name, values in data.items():
+            if name not in fields:
+                raise ArthoiError(f"{source}: unknown section {name!r}; sections: "
+                                  f"{', '.join(fields)}")
+            if not isinstance(values, dict):
+                raise ArthoiError(f"{source}: section {name!r} must be a mapping")
+            section = getattr(out, name)
+            known = {f.name: f for f in dataclasses.fields(section)}
+            for key, value in values.items():
+                if key not in known:
+                    raise ArthoiError(f"{source}: unknown key {name}.{key}")
+                default = getattr(section, key)
+                if isinstance(default, bool) and not isinstance(value, bool) or (
+                        isinstance(default, (int, float)) and not isinstance(default, bool)
+                        and (isinstance(value, bool) or not isinstance(value, (int, float)))):
+                    raise ArthoiError(f"{source}: {name}.{key} must be a "
+                                      f"{type(default).__name__}, got {value!r}")
+                if isinstance(default, int) and not isinstance(default, bool) \
+                        and isinstance(value, float) and not value.is_integer():
+                    raise ArthoiError(f"{source}: {name}.{key} must be an integer, got {value!r}")
+                setattr(section, key, type(default)(value) if isinstance(
+                    default, (int, float)) and not isinstance(default, bool) else value)
+            if hasattr(section, "validate"):
+                try:
+                    section.validate()
+                except ArthoiError as exc:
+                    raise ArthoiError(f"{source}: {exc}") from None
+        return out
+
+
+def load_config(path: str | None) -> Config:
+    """The config of a JSON or TOML file (sections as in :class:`Config`), or the defaults."""
+    import json
+    from pathlib import Path
+
+    if path is None:
+        return Config()
+    p = Path(path)
+    if not p.is_file():
+        raise ArthoiError(f"{p}: config file not found")
+    try:
+        if p.suffix.lower() == ".toml":
+            import tomllib
+
+            data = tomllib.loads(p.read_text())
+        else:
+            data = json.loads(p.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ArthoiError(f"{p}: not a valid {'TOML' if p.suffix == '.toml' else 'JSON'} "
+                          f"config ({exc})") from None
+    return Config.from_dict(data, source=str(p))

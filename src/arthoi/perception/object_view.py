@@ -52,9 +52,13 @@ def camera_tensors(camera: Camera, dtype=torch.float32, device="cpu") -> dict:
 
 @torch.no_grad()
 def render_object(g: Gaussians, camera: Camera, part_labels: np.ndarray | None = None,
-                  part_poses: np.ndarray | None = None) -> ObjectView:
+                  part_poses: np.ndarray | None = None, scale_factor: float = 1.0) -> ObjectView:
     """Render the object in its initial state (one frame), or with the moving part
     (``part_labels`` [N] bool) moved by each world-frame pose of ``part_poses`` [T, 4, 4].
+
+    ``scale_factor`` < 1 shrinks every Gaussian: the expected depth of wide splats seen at a
+    grazing angle leans several centimetres toward the camera, thin ones much less (use it for
+    depth tests, not for pictures).
 
     Returns:
         :class:`ObjectView` with T = 1 or len(part_poses).
@@ -62,6 +66,7 @@ def render_object(g: Gaussians, camera: Camera, part_labels: np.ndarray | None =
     from arthoi.render import rasterize_gaussians
 
     base = gaussian_tensors(g)
+    base["scales"] = base["scales"] * scale_factor
     cam = camera_tensors(camera)
     poses = np.eye(4)[None] if part_poses is None else np.asarray(part_poses, np.float64)
     labels = (np.zeros(len(g), bool) if part_labels is None
@@ -76,7 +81,9 @@ def render_object(g: Gaussians, camera: Camera, part_labels: np.ndarray | None =
             means = base["means"].clone()
             means[sel] = means[sel] @ R.T + tr
             args["means"] = means
-            args["quats"] = _rotate_quats(base["quats"], sel, R)
+            quats = base["quats"].clone()
+            quats[sel] = rotate_quats(quats[sel], R)
+            args["quats"] = quats
         out = rasterize_gaussians(**args, **cam)
         a = out.alpha.numpy()
         alphas.append(a)
@@ -86,13 +93,12 @@ def render_object(g: Gaussians, camera: Camera, part_labels: np.ndarray | None =
                       np.stack(rgbs).astype(np.float32))
 
 
-def _rotate_quats(quats: torch.Tensor, sel: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+def rotate_quats(quats: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """Quaternions [N, 4] (w, x, y, z) of Gaussians turned by the rotation R [3, 3]
+    (differentiable in R)."""
     import roma
 
-    q = quats.clone()
-    wxyz = q[sel]
-    xyzw = torch.cat([wxyz[:, 1:], wxyz[:, :1]], 1)
+    xyzw = torch.cat([quats[:, 1:], quats[:, :1]], 1)
     r = roma.rotmat_to_unitquat(R[None]).expand(len(xyzw), 4)
     out = roma.quat_product(r, roma.quat_normalize(xyzw))
-    q[sel] = torch.cat([out[:, 3:], out[:, :3]], 1)
-    return q
+    return torch.cat([out[:, 3:], out[:, :3]], 1)

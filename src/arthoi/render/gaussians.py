@@ -73,15 +73,21 @@ class RenderOutput:
         alpha: [H, W] or [C, H, W] accumulated opacity, 1 - final transmittance.
         depth: [H, W] or [C, H, W] accumulated camera-frame depth sum_i w_i z_i (metres), not
             normalised: ``depth / alpha`` is the expected depth where alpha > 0.
+        features: [H, W, F] or [C, H, W, F] accumulated extra features sum_i w_i f_i (no
+            background), or None when none were given.
     """
 
     rgb: torch.Tensor
     alpha: torch.Tensor
     depth: torch.Tensor
+    features: torch.Tensor | None = None
 
     def unbatched(self, batched: bool) -> "RenderOutput":
         """Drop the leading camera dimension when the caller gave a single camera."""
-        return self if batched else RenderOutput(self.rgb[0], self.alpha[0], self.depth[0])
+        if batched:
+            return self
+        return RenderOutput(self.rgb[0], self.alpha[0], self.depth[0],
+                            None if self.features is None else self.features[0])
 
 
 @dataclass
@@ -116,6 +122,7 @@ class _Inputs:
     height: int
     background: torch.Tensor  # [3]
     batched: bool
+    features: torch.Tensor | None = None  # [N, F]
 
 
 def _check_shape(t: torch.Tensor, name: str, shape: tuple[int, ...], expected: str) -> None:
@@ -124,7 +131,7 @@ def _check_shape(t: torch.Tensor, name: str, shape: tuple[int, ...], expected: s
 
 
 def check_inputs(means, quats, scales, opacities, colors, K, T_cw, width, height,
-                 background=None) -> _Inputs:
+                 background=None, features=None) -> _Inputs:
     """Validate and normalise the public arguments (shared by every backend).
 
     Raises:
@@ -136,6 +143,8 @@ def check_inputs(means, quats, scales, opacities, colors, K, T_cw, width, height
                  K=K, T_cw=T_cw)
     if background is not None:
         named["background"] = background
+    if features is not None:
+        named["features"] = features
     for name, t in named.items():
         if not isinstance(t, torch.Tensor):
             raise ArthoiError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
@@ -149,6 +158,9 @@ def check_inputs(means, quats, scales, opacities, colors, K, T_cw, width, height
     _check_shape(quats, "quats", (n, 4), f"[N, 4] with N = {n}")
     _check_shape(scales, "scales", (n, 3), f"[N, 3] with N = {n}")
     _check_shape(opacities, "opacities", (n,), f"[N] with N = {n}")
+    if features is not None and (features.ndim != 2 or features.shape[0] != n
+                                 or features.shape[1] < 1):
+        raise ShapeError("features", f"[N, F] with N = {n} and F >= 1", tuple(features.shape))
     if not (colors.ndim == 2 and tuple(colors.shape) == (n, 3)) and not (
             colors.ndim == 3 and colors.shape[0] == n and colors.shape[1] in (1, 4, 9, 16)
             and colors.shape[2] == 3):
@@ -178,6 +190,8 @@ def check_inputs(means, quats, scales, opacities, colors, K, T_cw, width, height
         t.to(dt) for t in (quats, scales, opacities, colors, K, T_cw, background))
     named.update(quats=quats, scales=scales, opacities=opacities, colors=colors, K=K, T_cw=T_cw,
                  background=background)
+    if features is not None:
+        features = named["features"] = features.to(dt)
     for name, t in named.items():
         if not bool(torch.isfinite(t).all()):
             raise ArthoiError(f"{name} contains NaN or infinite values")
@@ -196,7 +210,7 @@ def check_inputs(means, quats, scales, opacities, colors, K, T_cw, width, height
         raise ArthoiError("K must be pinhole intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] "
                           "with fx, fy > 0")
     return _Inputs(means, quats, scales, opacities, colors, K, T_cw, int(width), int(height),
-                   background, batched)
+                   background, batched, features)
 
 
 def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
@@ -636,7 +650,8 @@ def _image_to_tiles(img: torch.Tensor, plan: _TilePlan) -> torch.Tensor:
 def rasterize_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
                         opacities: torch.Tensor, colors: torch.Tensor, K: torch.Tensor,
                         T_cw: torch.Tensor, width: int, height: int,
-                        background: torch.Tensor | None = None, *, near: float = NEAR,
+                        background: torch.Tensor | None = None, *,
+                        features: torch.Tensor | None = None, near: float = NEAR,
                         backend: str = "auto", tile_size: int = 4) -> RenderOutput:
     """Render 3D Gaussians into one or C pinhole cameras; differentiable w.r.t. every tensor.
 
@@ -654,6 +669,8 @@ def rasterize_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.
         T_cw: [4, 4] or [C, 4, 4] world-to-camera extrinsics.
         width, height: image size in pixels (> 0).
         background: [3] colour behind the Gaussians (default black).
+        features: [N, F] extra per-Gaussian channels (labels, ids) composited like colour,
+            in the same pass (no background); returned as ``RenderOutput.features``.
         near: Gaussians with camera-frame depth <= near are culled.
         backend: "torch" (this module), "gsplat" (CUDA, needs the ``gsplat`` extra), or "auto"
             (gsplat for CUDA tensors when it is installed, else torch).
@@ -667,7 +684,7 @@ def rasterize_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.
     if backend not in ("auto", "torch", "gsplat"):
         raise ArthoiError(f"backend must be 'auto', 'torch' or 'gsplat', got {backend!r}")
     inp = check_inputs(means, quats, scales, opacities, colors, K, T_cw, width, height,
-                       background)
+                       background, features)
     if backend == "gsplat" or (backend == "auto" and inp.means.is_cuda):
         from arthoi.render import gsplat_backend
 
@@ -683,12 +700,18 @@ def _rasterize_torch(inp: _Inputs, near: float, tile: int) -> RenderOutput:
     proj = project_gaussians(inp.means, inp.quats, inp.scales, inp.K, inp.T_cw, inp.width,
                              inp.height, near)
     rgb = gaussian_colors(inp.colors, inp.means, inp.T_cw)  # [C, N, 3]
-    feats = torch.cat([rgb, proj.depths[..., None]], dim=-1).reshape(C * N, 4)
+    parts = [rgb, proj.depths[..., None]]
+    if inp.features is not None:
+        parts.append(inp.features.expand(C, N, inp.features.shape[1]))
+    feats = torch.cat(parts, dim=-1)
+    feats = feats.reshape(C * N, feats.shape[-1])
     opac = inp.opacities.expand(C, N).reshape(C * N)
     plan = _bin_tiles(proj.means2d.detach(), proj.covs2d.detach(), proj.depths.detach(),
                       proj.visible, inp.opacities.detach(), inp.width, inp.height, tile)
     acc = _Composite.apply(proj.means2d.reshape(C * N, 2), proj.conics.reshape(C * N, 3), opac,
-                           feats, plan)  # [C, H, W, 5]: rgb, depth, alpha
-    alpha = acc[..., 4]
+                           feats, plan)  # [C, H, W, 5 + F]: rgb, depth, features, alpha
+    alpha = acc[..., -1]
     rgb = acc[..., :3] + (1.0 - alpha)[..., None] * inp.background
-    return RenderOutput(rgb=rgb, alpha=alpha, depth=acc[..., 3]).unbatched(inp.batched)
+    extra = None if inp.features is None else acc[..., 4:-1]
+    return RenderOutput(rgb=rgb, alpha=alpha, depth=acc[..., 3],
+                        features=extra).unbatched(inp.batched)

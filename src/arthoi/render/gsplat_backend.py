@@ -15,7 +15,7 @@ import math
 import torch
 
 from arthoi.errors import ArthoiError
-from arthoi.render.gaussians import LOWPASS, RenderOutput, _Inputs
+from arthoi.render.gaussians import LOWPASS, RenderOutput, _Inputs, gaussian_colors
 
 
 def available() -> bool:
@@ -39,12 +39,21 @@ def rasterize(inp: _Inputs, near: float) -> RenderOutput:
         raise ArthoiError("backend='gsplat' needs the gsplat package: "
                           "pip install 'arthoi[gsplat]'") from exc
     sh_degree = None if inp.colors.ndim == 2 else int(round(math.sqrt(inp.colors.shape[1]))) - 1
+    colors = inp.colors
+    if inp.features is not None:
+        # Extra channels ride along with the colour (evaluated here when it is SH).
+        C, N = inp.T_cw.shape[0], inp.means.shape[0]
+        rgb = gaussian_colors(inp.colors, inp.means, inp.T_cw)
+        colors = torch.cat([rgb, inp.features.expand(C, N, -1)], dim=-1)
+        sh_degree = None
     renders, alphas, _ = rasterization(
         means=inp.means, quats=inp.quats, scales=inp.scales, opacities=inp.opacities,
-        colors=inp.colors, viewmats=inp.T_cw, Ks=inp.K, width=inp.width, height=inp.height,
+        colors=colors, viewmats=inp.T_cw, Ks=inp.K, width=inp.width, height=inp.height,
         near_plane=near, eps2d=LOWPASS, sh_degree=sh_degree, packed=False,
         render_mode="RGB+D", rasterize_mode="classic")
     alpha = alphas[..., 0]
     # Background composited here (not by gsplat) so it never leaks into the depth channel.
     rgb = renders[..., :3] + (1.0 - alpha)[..., None] * inp.background
-    return RenderOutput(rgb=rgb, alpha=alpha, depth=renders[..., 3]).unbatched(inp.batched)
+    extra = None if inp.features is None else renders[..., 3:-1]
+    return RenderOutput(rgb=rgb, alpha=alpha, depth=renders[..., -1],
+                        features=extra).unbatched(inp.batched)

@@ -1,0 +1,134 @@
+"""``arthoi bench stage1 --suite NAME [--ablations]``: Stage I against ground truth.
+
+For every scene of the suite (generated once, see :mod:`arthoi.bench.suites`): the
+observations (cached in the scene's priors/), then Stage I, and the metrics of SPEC §4
+(:mod:`arthoi.metrics.articulation`); with ``--ablations`` the same scenes also run without
+the binding loss, without the tracking loss and without the rendering loss, in the same run.
+A scene where Stage I refuses (no motion, not one joint) counts as a wrong joint type.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+VARIANTS = {
+    "full": {},
+    "no_binding": {"use_binding": False},
+    "no_tracking": {"use_tracking": False},
+    "no_rendering": {"use_rendering": False},
+}
+
+_COLS = [("type_correct", "type ok", "{}"), ("rotation_error_deg", "rot deg", "{:.2f}"),
+         ("rotation_error_max_deg", "rot max", "{:.2f}"),
+         ("axis_direction_error_deg", "axis deg", "{:.2f}"),
+         ("axis_position_error_cm", "pivot cm", "{:.2f}"), ("state_error_deg", "state deg", "{:.2f}"),
+         ("state_error_cm", "state cm", "{:.2f}"), ("part_iou", "part IoU", "{:.3f}"),
+         ("time_s", "time s", "{:.1f}"), ("peak_mb", "peak MB", "{:.0f}")]
+
+
+def gt_articulation(scene_dir: Path) -> tuple[dict, np.ndarray]:
+    gt = json.loads((scene_dir / "gt" / "articulation.json").read_text())
+    gt["part_poses"] = np.load(scene_dir / "gt" / "part_poses.npy", allow_pickle=False)
+    return gt, np.load(scene_dir / "gt" / "part_labels.npy", allow_pickle=False)
+
+
+def evaluate(scene_dir: Path, obs, config, scene=None) -> dict:
+    """Stage I on one scene with ``config``; its metrics, time and peak memory."""
+    from arthoi.bench.memory import peak_memory
+    from arthoi.metrics.articulation import articulation_metrics
+    from arthoi.scene.format import load_scene
+    from arthoi.stage1.pipeline import ArticulationError, reconstruct_object
+
+    scene = scene or load_scene(scene_dir)
+    gt, gt_labels = gt_articulation(scene_dir)
+    t0 = time.perf_counter()
+    with peak_memory() as mem:
+        try:
+            r = reconstruct_object(scene, obs, config)
+        except ArticulationError as exc:
+            return {"type": None, "gt_type": gt["type"], "type_correct": False,
+                    "error": str(exc), "time_s": time.perf_counter() - t0}
+    dt = time.perf_counter() - t0
+    pred = {"type": r.joint.type, "axis": r.joint.axis, "pivot": r.joint.pivot,
+            "states": r.joint.states, "part_poses": r.joint.poses}
+    m = articulation_metrics(pred, gt, r.labels, gt_labels)
+    per_frame = articulation_metrics({**pred, "part_poses": r.frame_motion.poses}, gt)
+    m["per_frame_rotation_error_deg"] = per_frame["rotation_error_deg"]
+    m.update(time_s=dt, peak_mb=mem["peak_mb"], evidence=r.evidence, stats=r.stats)
+    return m
+
+
+def _table(name: str, rows: list[tuple[str, dict]]) -> list[str]:
+    head = f"{'scene':18s}" + "".join(f"{c[1]:>10s}" for c in _COLS)
+    lines = [f"== {name}", head, "-" * len(head)]
+    for scene, m in rows:
+        cells = []
+        for key, _, fmt in _COLS:
+            v = m.get(key)
+            cells.append(f"{'-' if v is None else fmt.format(v):>10s}")
+        lines.append(f"{scene:18s}" + "".join(cells) + (f"  ({m['error'][:60]})"
+                                                        if m.get("error") else ""))
+    lines.append("-" * len(head))
+    for key, label, fmt in _COLS:
+        vals = [m[key] for _, m in rows if m.get(key) is not None]
+        if not vals:
+            continue
+        if key == "type_correct":
+            lines.append(f"{label:12s} {sum(vals)} of {len(rows)}")
+            continue
+        lines.append(f"{label:12s} mean {fmt.format(np.mean(vals)):>9s}  min "
+                     f"{fmt.format(np.min(vals)):>9s}  max {fmt.format(np.max(vals)):>9s}")
+    return lines
+
+
+def summarise(rows: list[tuple[str, dict]]) -> dict:
+    out = {"type_correct": int(sum(bool(m.get("type_correct")) for _, m in rows)),
+           "scenes": len(rows)}
+    for key, _, _ in _COLS[1:]:
+        vals = [m[key] for _, m in rows if m.get(key) is not None]
+        if vals:
+            out[key] = {"mean": float(np.mean(vals)), "min": float(np.min(vals)),
+                        "max": float(np.max(vals))}
+    return out
+
+
+def run_stage1_bench(suite_name: str, ablations: bool = False, json_path: str | None = None,
+                     scenes_dir: str | None = None, log=print) -> int:
+    from arthoi.bench.suites import ensure_scenes, get_suite, scene_name
+    from arthoi.config import Config
+    from arthoi.perception.observe import observe
+    from arthoi.scene.format import load_scene
+
+    suite = get_suite(suite_name)
+    scenes = ensure_scenes(suite, scenes_dir, log=log)
+    variants = VARIANTS if ablations else {"full": {}}
+    results: dict[str, list] = {v: [] for v in variants}
+    for category, seed, path in scenes:
+        name = scene_name(category, seed)
+        scene = load_scene(path)
+        base = Config()
+        obs = observe(scene, base)
+        for v, changes in variants.items():
+            cfg = copy.deepcopy(base)
+            for k, val in changes.items():
+                setattr(cfg.stage1, k, val)
+            m = evaluate(path, obs, cfg, scene)
+            results[v].append((name, m))
+            log(f"{name:18s} {v:13s} type {m.get('type')} rot {m.get('rotation_error_deg', float('nan')):.2f} deg "
+                f"IoU {m.get('part_iou', float('nan')):.3f} {m['time_s']:.1f} s")
+    lines = []
+    for v in variants:
+        lines += _table(v, results[v]) + [""]
+    log("\n".join(lines))
+    if json_path:
+        from arthoi.io import write_json
+
+        write_json(json_path, {"suite": suite_name, "variants": {
+            v: {"scenes": {n: m for n, m in rows}, "summary": summarise(rows)}
+            for v, rows in results.items()}})
+    return 0

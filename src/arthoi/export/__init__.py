@@ -1,0 +1,1 @@
+"""Exports of a reconstruction: the articulation record, simulator files (URDF, MJCF)."""

@@ -1,0 +1,220 @@
+"""Stage I, step 6 (SPEC §3.2.6): the joint that explains the per-frame motions.
+
+Three models are fitted to the per-frame part poses P(t) (world frame, relative to frame 0):
+
+- revolute: one axis a through a pivot p, an angle theta(t): P(t) = rot(a, p, theta(t));
+- prismatic: one direction a, a distance d(t): P(t) = trans(d(t) a);
+- free: the whole object moves (6-DoF per frame; no static part to attach a joint to).
+
+Each model's residual is the RMS distance, over the part's points and the frames, between the
+per-frame pose and the model's pose, as a fraction of the part's size. The type is chosen from
+that evidence (:func:`choose_joint`), then :func:`refine_joint` re-optimises the chosen joint's
+own parameters over the whole clip with the Stage I losses, so the result is a valid
+articulation by construction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from arthoi.config import Stage1Config
+from arthoi.errors import ArthoiError
+from arthoi.geometry import prismatic_pose, revolute_pose
+from arthoi.stage1.motion import (MotionData, binding_loss, render_loss, rotvec_to_matrix,
+                                  to_matrix, track_loss)
+
+
+class ArticulationError(ArthoiError):
+    """The video's motion has no valid articulation (no motion, or not one joint)."""
+
+
+@dataclass
+class Joint:
+    """A fitted joint (world frame).
+
+    Attributes:
+        type: "revolute", "prismatic" or "free".
+        axis: [3] unit direction (revolute: rotation axis, right-handed; prismatic: slide).
+        pivot: [3] a point on the revolute axis (closest to the part's centre); the part's
+            centre for the others.
+        states: [T] radians (revolute) or metres (prismatic) relative to frame 0 (state 0 is
+            the asset's initial state); zeros for free.
+        poses: [T, 4, 4] the part's motion the joint produces, x(t) = P(t) x(0).
+        residual: RMS distance (fraction of the part's bounding-box diagonal) between the
+            per-frame motion and this joint.
+    """
+
+    type: str
+    axis: np.ndarray
+    pivot: np.ndarray
+    states: np.ndarray
+    poses: np.ndarray
+    residual: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def limits(self) -> tuple[float, float]:
+        return float(self.states.min()), float(self.states.max())
+
+
+def _residual(poses: np.ndarray, model: np.ndarray, pts: np.ndarray, size: float) -> float:
+    a = np.einsum("tij,nj->tni", poses[:, :3, :3], pts) + poses[:, None, :3, 3]
+    b = np.einsum("tij,nj->tni", model[:, :3, :3], pts) + model[:, None, :3, 3]
+    return float(np.sqrt(((a - b) ** 2).sum(-1).mean()) / max(size, 1e-9))
+
+
+def _signed(axis: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flip the axis so that the largest excursion is positive (limits read [0, hi])."""
+    if states[np.argmax(np.abs(states))] < 0:
+        return -axis, -states
+    return axis, states
+
+
+def fit_revolute(poses: np.ndarray, pts: np.ndarray) -> Joint:
+    from scipy.spatial.transform import Rotation
+
+    T = len(poses)
+    r = Rotation.from_matrix(poses[:, :3, :3]).as_rotvec()
+    w, V = np.linalg.eigh(r.T @ r)
+    axis = V[:, -1]
+    theta = r @ axis
+    axis, theta = _signed(axis, theta)
+    centre = pts.mean(0)
+    A, b = [], []
+    for t in range(T):
+        R = revolute_pose(axis, np.zeros(3), theta[t])[:3, :3]
+        A.append(np.eye(3) - R)
+        b.append(poses[t, :3, 3])
+    A.append(1e-3 * axis[None])  # fixes the free position along the axis at the centre's
+    b.append(1e-3 * np.array([axis @ centre]))
+    pivot = np.linalg.lstsq(np.concatenate(A), np.concatenate(b), rcond=None)[0]
+    model = np.stack([revolute_pose(axis, pivot, th) for th in theta])
+    return Joint("revolute", axis, pivot, theta, model)
+
+
+def fit_prismatic(poses: np.ndarray, pts: np.ndarray) -> Joint:
+    centre = pts.mean(0)
+    d = np.einsum("tij,j->ti", poses[:, :3, :3], centre) + poses[:, :3, 3] - centre
+    w, V = np.linalg.eigh(d.T @ d)
+    axis = V[:, -1]
+    dist = d @ axis
+    axis, dist = _signed(axis, dist)
+    model = np.stack([prismatic_pose(axis, s) for s in dist])
+    return Joint("prismatic", axis, centre, dist, model)
+
+
+def free_joint(poses: np.ndarray, pts: np.ndarray) -> Joint:
+    return Joint("free", np.array([0.0, 0.0, 1.0]), pts.mean(0), np.zeros(len(poses)),
+                 np.asarray(poses, np.float64).copy())
+
+
+def choose_joint(poses: np.ndarray, pts: np.ndarray, whole_object: bool,
+                 config: Stage1Config = Stage1Config()) -> tuple[Joint, dict]:
+    """Fit every model and pick one; returns the joint and the evidence.
+
+    Raises:
+        ArticulationError: no single joint explains the motion (both residuals too large).
+    """
+    from arthoi.geometry import rotation_angle
+
+    size = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    rev, pri = fit_revolute(poses, pts), fit_prismatic(poses, pts)
+    rev.residual = _residual(poses, rev.poses, pts, size)
+    pri.residual = _residual(poses, pri.poses, pts, size)
+    max_rot = float(np.degrees(rotation_angle(poses[:, :3, :3]).max()))
+    centre = pts.mean(0)
+    travel = np.linalg.norm(np.einsum("tij,j->ti", poses[:, :3, :3], centre)
+                            + poses[:, :3, 3] - centre, axis=1)
+    evidence = {
+        "revolute_residual": rev.residual, "prismatic_residual": pri.residual,
+        "max_rotation_deg": max_rot, "max_travel_m": float(travel.max()),
+        "part_size_m": size, "whole_object_moves": bool(whole_object),
+    }
+    if whole_object:
+        joint = free_joint(poses, pts)
+        evidence["reason"] = "the whole object moves: a free rigid body"
+    elif max_rot < config.prismatic_max_rotation_deg:
+        joint = pri
+        evidence["reason"] = (f"the part turns at most {max_rot:.1f} deg "
+                              f"(< {config.prismatic_max_rotation_deg} deg): it slides")
+    else:
+        joint = rev if rev.residual <= pri.residual else pri
+        evidence["reason"] = (f"{joint.type} explains the motion best (residual "
+                              f"{joint.residual:.4f} vs {max(rev.residual, pri.residual):.4f})")
+    evidence["type"] = joint.type
+    if not whole_object and joint.residual > config.max_joint_residual:
+        raise ArticulationError(
+            f"the part's motion is not explained by one joint: best residual "
+            f"{min(rev.residual, pri.residual):.3f} of the part's size (revolute "
+            f"{rev.residual:.3f}, prismatic {pri.residual:.3f}; limit "
+            f"{config.max_joint_residual}); largest rotation {max_rot:.1f} deg, travel "
+            f"{travel.max() * 100:.1f} cm")
+    return joint, evidence
+
+
+def _joint_poses(kind: str, u: torch.Tensor, p: torch.Tensor, s: torch.Tensor):
+    a = u / u.norm()
+    if kind == "revolute":
+        R = rotvec_to_matrix(s[:, None] * a)
+        t = p - (R @ p[:, None])[..., 0]
+    else:
+        R = torch.eye(3).expand(len(s), 3, 3)
+        t = s[:, None] * a
+    return R, t
+
+
+def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
+    """Re-optimise the joint's own parameters (axis, pivot, one state per frame; state 0 held
+    at 0) over the whole clip with the tracks, binding, smoothness and (on a few frames per
+    step) rendering losses. Free joints are returned as they are."""
+    c = data.config
+    if joint.type == "free" or c.joint_iterations == 0:
+        return joint
+    T = data.num_frames
+    u = torch.tensor(joint.axis, dtype=torch.float32, requires_grad=True)
+    p = torch.tensor(joint.pivot, dtype=torch.float32, requires_grad=True)
+    s_free = torch.tensor(joint.states[1:], dtype=torch.float32, requires_grad=True)
+    params = [u, s_free] + ([p] if joint.type == "revolute" else [])
+    opt = torch.optim.Adam(params, lr=c.joint_lr)
+    sigma = c.smooth_sigma_rad if joint.type == "revolute" else c.smooth_sigma_m
+    moved_ids = np.nonzero(moved)[0]
+    rng = np.random.default_rng(0)
+    for it in range(c.joint_iterations):
+        opt.zero_grad()
+        s = torch.cat([torch.zeros(1), s_free])
+        R, tr = _joint_poses(joint.type, u, p, s)
+        loss = c.w_smooth * ((s[1:] - s[:-1]) / sigma).pow(2).mean()
+        if c.use_tracking and c.w_tracks > 0:
+            loss = loss + c.w_tracks * sum(track_loss(data, t, R[t], tr[t])
+                                           for t in range(1, T)) / (T - 1)
+        if c.use_binding and c.w_binding > 0 and len(data.pairs):
+            loss = loss + c.w_binding * sum(binding_loss(data, R[t], tr[t])
+                                            for t in moved_ids) / max(len(moved_ids), 1)
+        if c.use_rendering and c.w_rec > 0 and len(moved_ids):
+            k = min(c.joint_render_frames, len(moved_ids))
+            pick = rng.choice(moved_ids, size=k, replace=False)
+            loss = loss + c.w_rec * sum(render_loss(data, int(t), R[t], tr[t])
+                                        for t in pick) / k
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        s = torch.cat([torch.zeros(1), s_free]).double().numpy()
+        axis = (u / u.norm()).double().numpy()
+        pivot = p.detach().double().numpy()
+    axis, s = _signed(axis, s)
+    make = revolute_pose if joint.type == "revolute" else (
+        lambda a, _p, st: prismatic_pose(a, st))
+    poses = np.stack([make(axis, pivot, st) for st in s])
+    if joint.type == "revolute":
+        # Report the pivot as the axis point closest to the part's centre.
+        centre = data.centre.double().numpy()
+        pivot = pivot + axis * ((centre - pivot) @ axis)
+    out = Joint(joint.type, axis, pivot, s, poses, joint.residual, dict(joint.extra))
+    return out
+
+
+__all__ = ["ArticulationError", "Joint", "choose_joint", "fit_prismatic", "fit_revolute",
+           "free_joint", "refine_joint", "to_matrix"]

@@ -1,0 +1,206 @@
+"""Stage I, step 3 (SPEC §3.2.3): per-Gaussian part labels by visibility-aware back-projection
+of the dense part masks, voted over frames.
+
+Frame 0 shows the object in its initial state, where the Gaussians are: a Gaussian seen there
+(its depth agrees with the rendered depth) votes for the label of the part mask at its pixel.
+Once the part's motion P(t) is estimated, each later frame tests the *moving* hypothesis: moved
+by P(t), would the Gaussian be seen, and is it then inside the part mask (a vote for the part)
+or outside it, off the person (a vote against)? Gaussians hidden in frame 0 (a door's inside,
+a drawer's sides) are labelled this way once the motion reveals them; those no frame sees take
+the majority label of their nearest voted neighbours.
+
+Frames: Gaussian means in the world frame, poses world-frame x(t) = P(t) x(0), pixels OpenCV.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from arthoi.config import Stage1Config
+from arthoi.scene.format import Camera
+
+
+@dataclass
+class LabelVotes:
+    """Votes and the resulting labels, one entry per object Gaussian.
+
+    Attributes:
+        part: [N] float, weighted votes for the moving part.
+        static: [N] float, weighted votes for the static part.
+        labels: [N] bool, True = moving part.
+        observed: [N] bool, at least one frame voted (the rest were propagated).
+    """
+
+    part: np.ndarray
+    static: np.ndarray
+    labels: np.ndarray
+    observed: np.ndarray
+
+    @property
+    def confidence(self) -> np.ndarray:
+        """[N] in [0, 1]: the winning share of the votes (0.5 = undecided, propagated)."""
+        tot = self.part + self.static
+        win = np.maximum(self.part, self.static)
+        return np.where(tot > 0, win / np.maximum(tot, 1e-9), 0.5)
+
+
+def _lookup(img: np.ndarray, uv: np.ndarray, inside: np.ndarray, fill) -> np.ndarray:
+    H, W = img.shape[:2]
+    c = np.clip(np.round(uv).astype(int), 0, [W - 1, H - 1])
+    out = img[c[:, 1], c[:, 0]]
+    return np.where(inside, out, fill)
+
+
+def _depth_test(camera: Camera, x: np.ndarray, depth: np.ndarray, tol: float):
+    """Pixels [N, 2] of world points x [N, 3], and against a rendered depth map [H, W] (inf
+    where empty): ``on`` [N] the point lies on the visible surface (within tol), ``front`` [N]
+    it lies in front of it (or where nothing is rendered)."""
+    uv, z = camera.project(x)
+    H, W = depth.shape
+    inside = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) \
+        & (uv[:, 1] < H - 0.5)
+    d = _lookup(depth, uv, inside, np.inf)
+    on = inside & np.isfinite(d) & (np.abs(z - d) <= tol)
+    front = inside & (z < d - tol)
+    return uv, on, front
+
+
+def _visible(camera: Camera, x: np.ndarray, depth: np.ndarray, tol: float):
+    uv, on, front = _depth_test(camera, x, depth, tol)
+    return uv, None, on
+
+
+def vote_labels(means: np.ndarray, camera: Camera, part_masks: np.ndarray,
+                human_masks: np.ndarray, depth0: np.ndarray, frames: np.ndarray | None = None,
+                poses: np.ndarray | None = None, depths: np.ndarray | None = None,
+                config: Stage1Config = Stage1Config()) -> LabelVotes:
+    """Label the object's Gaussians from the part masks.
+
+    Args:
+        means: [N, 3] Gaussian centres in the initial state (world frame).
+        camera: the scene camera.
+        part_masks: [T, H, W] bool dense moving-part masks M^d(t).
+        human_masks: [T, H, W] bool; pixels of the person cast no vote.
+        depth0: [H, W] rendered object depth in frame 0 (inf where empty).
+        frames: moved frames that vote (besides frame 0); needs ``poses`` and ``depths``.
+        poses: [T, 4, 4] the part's estimated world-frame motion.
+        depths: [len(frames), H, W] the object rendered at those frames with the current
+            labels and poses (its visible surface there).
+    """
+    N = len(means)
+    part = np.zeros(N)
+    static = np.zeros(N)
+    tol = config.visibility_tolerance_m
+    uv0, _, vis0 = _visible(camera, means, depth0, tol)
+    vis0 &= ~_lookup(human_masks[0], uv0, vis0, True)
+    in0 = _lookup(part_masks[0], uv0, vis0, False)
+    w0 = config.frame0_vote_weight
+    part += w0 * (vis0 & in0)
+    static += w0 * (vis0 & ~in0)
+    if frames is not None and len(frames):
+        for t, depth in zip(frames, depths):
+            P = poses[t]
+            moved = means @ P[:3, :3].T + P[:3, 3]
+            uvm, on, front = _depth_test(camera, moved, depth, tol)
+            seen = (on | front) & (np.linalg.norm(uvm - uv0, axis=1) >= config.vote_min_shift_px)
+            seen &= ~_lookup(human_masks[t], uvm, seen, True)
+            inside = _lookup(part_masks[t], uvm, seen, False)
+            # Moved with the part, a point on the part's visible surface is the part; one in
+            # front of what is seen, or seen where the part is not, cannot be.
+            part += seen & inside & on
+            static += seen & (front | ~inside)
+    observed = (part + static) > 0
+    labels = part > static
+    labels = propagate_labels(means, labels, observed, config.label_neighbours)
+    return LabelVotes(part, static, labels, observed)
+
+
+def propagate_labels(means: np.ndarray, labels: np.ndarray, observed: np.ndarray,
+                     k: int) -> np.ndarray:
+    """Unobserved Gaussians take the majority label of their k nearest observed ones."""
+    from scipy.spatial import cKDTree
+
+    out = labels.copy()
+    if observed.all() or not observed.any():
+        return out
+    src = np.nonzero(observed)[0]
+    k = min(k, len(src))
+    _, nn = cKDTree(means[src]).query(means[~observed], k=k)
+    nn = nn.reshape(len(nn), -1)
+    out[~observed] = labels[src][nn].mean(1) > 0.5
+    return out
+
+
+def binding_pairs(means: np.ndarray, labels: np.ndarray, camera: Camera, depth0: np.ndarray,
+                  hinge_px: np.ndarray, radius_px: float,
+                  config: Stage1Config = Stage1Config()) -> np.ndarray:
+    """Quasi-static binding (SPEC §3.2.4): the pair set E [P, 2] of (moving, static) Gaussian
+    indices.
+
+    Moving Gaussians seen in frame 0 within ``radius_px`` of a hinge-region track (``hinge_px``
+    [M, 2], their frame-0 pixels) are paired with every static Gaussian within
+    ``binding_radius`` of the object's bounding-box diagonal, evenly subsampled to
+    ``max_binding_pairs``.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(hinge_px) == 0 or labels.all() or not labels.any():
+        return np.zeros((0, 2), np.int64)
+    uv, _, vis = _visible(camera, means, depth0, config.visibility_tolerance_m)
+    cand = np.nonzero(labels & vis)[0]
+    if len(cand) == 0:
+        return np.zeros((0, 2), np.int64)
+    d, _ = cKDTree(hinge_px).query(uv[cand], k=1)
+    moving = cand[d <= radius_px]
+    diag = float(np.linalg.norm(means.max(0) - means.min(0)))
+    static_ids = np.nonzero(~labels)[0]
+    tree = cKDTree(means[static_ids])
+    pairs = [(i, static_ids[j]) for i, js in zip(moving, tree.query_ball_point(
+        means[moving], config.binding_radius * diag)) for j in js]
+    if not pairs:
+        return np.zeros((0, 2), np.int64)
+    pairs = np.asarray(pairs, np.int64)
+    if len(pairs) > config.max_binding_pairs:
+        keep = np.linspace(0, len(pairs) - 1, config.max_binding_pairs).round().astype(int)
+        pairs = pairs[keep]
+    return pairs
+
+
+def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
+                        min_share: float = 0.75, samples: int = 3000) -> np.ndarray:
+    """Labels made consistent over the collision mesh's connected pieces.
+
+    A mesh made of separate rigid pieces (a door slab, a handle, a carcass wall) says which
+    Gaussians belong together: each Gaussian joins the piece whose surface is nearest, and a
+    piece whose observed votes agree (the winner has ``min_share`` of them) labels all its
+    Gaussians, the ones no frame saw included (a door's back face). Pieces with split votes,
+    or a mesh in one piece, keep the per-Gaussian labels.
+
+    Args:
+        means: [N, 3] Gaussian centres (world, initial state). mesh: a trimesh.Trimesh or None.
+    """
+    from scipy.spatial import cKDTree
+
+    labels = votes.labels.copy()
+    if mesh is None:
+        return labels
+    pieces = mesh.split(only_watertight=False)
+    if len(pieces) < 2:
+        return labels
+    pts, owner = [], []
+    for k, piece in enumerate(pieces):
+        n = int(np.clip(samples * piece.area / mesh.area, 64, samples))
+        p = np.concatenate([piece.sample(n), piece.vertices])
+        pts.append(p)
+        owner.append(np.full(len(p), k))
+    _, nn = cKDTree(np.concatenate(pts)).query(means, k=1)
+    comp = np.concatenate(owner)[nn]
+    for k in range(len(pieces)):
+        sel = comp == k
+        part, static = votes.part[sel].sum(), votes.static[sel].sum()
+        tot = part + static
+        if tot > 0 and max(part, static) >= min_share * tot:
+            labels[sel] = part > static
+    return labels

@@ -1,0 +1,365 @@
+"""Stage I, step 5 (SPEC §3.2.5): the moving part's rigid motion in every frame.
+
+The part moves by P(t) = [R(t) | c + v(t) - R(t) c] (world frame, relative to frame 0), with
+rotation vector w(t) and translation v(t) about the part's centre c: the parameters xi(t) =
+(w, v) [6]. Each frame minimises
+
+    L = w_rec L_rec + w_tracks L_tr + w_binding L_a + w_smooth L_s
+
+warm-started from the previous frame: first the render-free terms with L-BFGS, then all of them
+with Adam and the rasteriser. Every term is a mean of squared residuals over its noise scale
+(see :class:`arthoi.config.Stage1Config`):
+
+- L_rec: L1 colour error of the rendered object (a per-channel gain/bias fitted on frame 0
+  absorbs the shading the unlit Gaussians lack) plus the squared error of the rendered part's
+  coverage against M^d(t), on the object's crop, person pixels excluded;
+- L_tr: Huber reprojection error of the dynamic tracks' 3D points (lifted from frame 0's
+  rendered depth) against their tracked pixels, visible frames only;
+- L_a: change of length of the bound (moving, static) pairs;
+- L_s: change of xi from the previous frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from arthoi.config import Stage1Config
+from arthoi.scene.format import Camera
+from arthoi.scene.gaussians import Gaussians
+
+
+def rotvec_to_matrix(w: torch.Tensor) -> torch.Tensor:
+    """[..., 3] rotation vectors -> [..., 3, 3] (smooth at 0)."""
+    import roma
+
+    return roma.rotvec_to_rotmat(w)
+
+
+def pose_matrices(xi: torch.Tensor, centre: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """xi [..., 6] about ``centre`` [3] -> R [..., 3, 3], t [..., 3] with x' = R x + t."""
+    R = rotvec_to_matrix(xi[..., :3])
+    t = centre + xi[..., 3:] - (R @ centre[:, None])[..., 0]
+    return R, t
+
+
+def xi_from_pose(P: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pose_matrices` for [..., 4, 4] poses -> [..., 6]."""
+    from scipy.spatial.transform import Rotation
+
+    P = np.asarray(P, np.float64)
+    R = P[..., :3, :3].reshape(-1, 3, 3)
+    w = Rotation.from_matrix(R).as_rotvec().reshape(P.shape[:-2] + (3,))
+    v = P[..., :3, 3] - centre + np.einsum("...ij,j->...i", P[..., :3, :3], centre)
+    return np.concatenate([w, v], -1)
+
+
+def to_matrix(R: torch.Tensor, t: torch.Tensor) -> np.ndarray:
+    P = np.tile(np.eye(4), R.shape[:-2] + (1, 1))
+    P[..., :3, :3] = R.detach().double().numpy()
+    P[..., :3, 3] = t.detach().double().numpy()
+    return P
+
+
+@dataclass
+class MotionData:
+    """Everything the per-frame losses read, prepared once (float32 tensors).
+
+    Gaussians are split into the static set and the moving set (``labels``); the camera is
+    cropped to the object's image region (``crop`` = x0, y0, width, height, at ``scale``).
+    """
+
+    static: dict[str, torch.Tensor]
+    moving: dict[str, torch.Tensor]
+    centre: torch.Tensor  # [3] world
+    K: torch.Tensor  # [3, 3] cropped (and scaled) intrinsics
+    K_full: torch.Tensor  # [3, 3] the scene camera's
+    T_cw: torch.Tensor  # [4, 4]
+    crop: tuple[int, int, int, int]
+    frames: torch.Tensor  # [T, h, w, 3] in [0, 1]
+    part_masks: torch.Tensor  # [T, h, w] float
+    valid: torch.Tensor  # [T, h, w] bool: off the person, inside the object's region
+    gain: torch.Tensor  # [3]
+    bias: torch.Tensor  # [3]
+    track_x: torch.Tensor  # [M, 3] world points of the dynamic tracks (frame 0)
+    track_px: torch.Tensor  # [T, M, 2] tracked pixels (full image)
+    track_vis: torch.Tensor  # [T, M] bool
+    pairs: torch.Tensor  # [P, 2] (moving index into ``moving``, static index into ``static``)
+    rest: torch.Tensor  # [P] frame-0 lengths
+    diag_px: float
+    config: Stage1Config = field(default_factory=Stage1Config)
+
+    @property
+    def num_frames(self) -> int:
+        return self.frames.shape[0]
+
+
+def _subset(g: Gaussians, mask: np.ndarray) -> dict[str, torch.Tensor]:
+    from arthoi.perception.object_view import gaussian_tensors
+
+    return gaussian_tensors(g.subset(mask))
+
+
+def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray,
+            part_masks: np.ndarray, human_masks: np.ndarray, regions: np.ndarray,
+            track_x: np.ndarray, track_px: np.ndarray, track_vis: np.ndarray,
+            pairs: np.ndarray, config: Stage1Config = Stage1Config()) -> MotionData:
+    """Build :class:`MotionData`.
+
+    Args:
+        g: the object's Gaussians (initial state). labels: [N] bool moving part.
+        frames: [T, H, W, 3] uint8 video. part_masks, human_masks, regions: [T, H, W] bool
+            (regions: where the object can be at t; the rendering loss looks only there).
+        track_x: [M, 3] world points of the dynamic tracks; track_px [T, M, 2]; track_vis [T, M].
+        pairs: [P, 2] binding pairs as indices into g (moving, static).
+    """
+    import cv2
+
+    T, H, W = frames.shape[:3]
+    ys, xs = np.nonzero(regions.any(0))
+    pad = 4
+    x0, x1 = max(int(xs.min()) - pad, 0), min(int(xs.max()) + pad + 1, W)
+    y0, y1 = max(int(ys.min()) - pad, 0), min(int(ys.max()) + pad + 1, H)
+    scale = min(1.0, config.render_max_side / max(x1 - x0, y1 - y0))
+    w, h = max(int(round((x1 - x0) * scale)), 1), max(int(round((y1 - y0) * scale)), 1)
+
+    def crop(a, interp):
+        out = [cv2.resize(np.ascontiguousarray(x[y0:y1, x0:x1]), (w, h), interpolation=interp)
+               if scale < 1 else x[y0:y1, x0:x1] for x in a]
+        return np.stack(out)
+
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * config.human_margin_px + 1,) * 2)
+    hum = np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in human_masks])
+    valid = regions & ~hum
+    K = camera.K.copy().astype(np.float64)
+    # Pixel centres stay at integer coordinates under the crop and the scaling.
+    K[0, 2] = (K[0, 2] - x0 + 0.5) * scale - 0.5
+    K[1, 2] = (K[1, 2] - y0 + 0.5) * scale - 0.5
+    K[:2, :2] *= scale
+    fr = crop(frames, cv2.INTER_AREA).astype(np.float32) / 255.0
+    pm = crop(part_masks.astype(np.float32), cv2.INTER_AREA)
+    va = crop(valid.astype(np.uint8), cv2.INTER_NEAREST) > 0
+    labels = np.asarray(labels, bool)
+    static, moving = _subset(g, ~labels), _subset(g, labels)
+    sidx = -np.ones(len(labels), np.int64)
+    sidx[~labels] = np.arange((~labels).sum())
+    midx = -np.ones(len(labels), np.int64)
+    midx[labels] = np.arange(labels.sum())
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    pr = np.stack([midx[pairs[:, 0]], sidx[pairs[:, 1]]], 1) if len(pairs) else pairs
+    pr = pr[(pr >= 0).all(1)] if len(pr) else pr
+    rest = (np.linalg.norm(g.means[pairs[:, 0]] - g.means[pairs[:, 1]], axis=1)
+            if len(pairs) else np.zeros(0))
+    rest = rest[(np.stack([midx[pairs[:, 0]], sidx[pairs[:, 1]]], 1) >= 0).all(1)] \
+        if len(pairs) else rest
+    centre = g.means[labels].mean(0) if labels.any() else g.means.mean(0)
+    f = lambda a, dt=torch.float32: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
+    data = MotionData(static, moving, f(centre), f(K), f(camera.K), f(camera.T_cw),
+                      (x0, y0, w, h), f(fr), f(pm), torch.as_tensor(va), f(np.ones(3)),
+                      f(np.zeros(3)), f(track_x), f(track_px), torch.as_tensor(track_vis),
+                      torch.as_tensor(pr, dtype=torch.long), f(rest),
+                      float(np.hypot(H, W)), config)
+    _fit_colour(data)
+    return data
+
+
+def render(data: MotionData, R: torch.Tensor, t: torch.Tensor):
+    """Render the object with the moving part at (R, t) on the crop.
+
+    Returns rgb [h, w, 3] (gain/bias applied), alpha [h, w], part coverage [h, w], depth
+    [h, w] (accumulated, see RenderOutput).
+    """
+    from arthoi.perception.object_view import rotate_quats
+    from arthoi.render import rasterize_gaussians
+
+    s, m = data.static, data.moving
+    means = torch.cat([s["means"], m["means"] @ R.T + t])
+    quats = torch.cat([s["quats"], rotate_quats(m["quats"], R)])
+    cat = lambda k: torch.cat([s[k], m[k]])  # noqa: E731
+    label = torch.cat([torch.zeros(len(s["means"]), 1), torch.ones(len(m["means"]), 1)])
+    out = rasterize_gaussians(means, quats, cat("scales"), cat("opacities"), cat("colors"),
+                              data.K, data.T_cw, data.crop[2], data.crop[3], features=label)
+    rgb = out.rgb * data.gain + data.bias * out.alpha[..., None]
+    return rgb, out.alpha, out.features[..., 0], out.depth
+
+
+@torch.no_grad()
+def _fit_colour(data: MotionData) -> None:
+    """Per-channel gain and bias of the unlit Gaussians' colour against frame 0."""
+    rgb, alpha, _, _ = render(data, torch.eye(3), torch.zeros(3))
+    sel = (alpha > 0.95) & data.valid[0]
+    if int(sel.sum()) < 20:
+        return
+    x, y = rgb[sel], data.frames[0][sel]
+    for c in range(3):
+        A = torch.stack([x[:, c], torch.ones_like(x[:, c])], 1)
+        sol = torch.linalg.lstsq(A, y[:, c:c + 1]).solution[:, 0]
+        data.gain[c], data.bias[c] = sol[0].clamp(0.3, 3.0), sol[1].clamp(-0.5, 0.5)
+
+
+def project(data: MotionData, x: torch.Tensor) -> torch.Tensor:
+    """World points [..., 3] -> full-image pixels [..., 2]."""
+    xc = x @ data.T_cw[:3, :3].T + data.T_cw[:3, 3]
+    uv = xc @ data.K_full.T
+    return uv[..., :2] / uv[..., 2:].clamp_min(1e-6)
+
+
+def track_loss(data: MotionData, t: int, R: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+    vis = data.track_vis[t]
+    if not bool(vis.any()):
+        return torch.zeros(())
+    x = data.track_x[vis] @ R.T + tr
+    e = (project(data, x) - data.track_px[t, vis]).norm(dim=-1) / (
+        data.config.track_sigma * data.diag_px)
+    d = data.config.track_robust
+    return torch.where(e < d, e ** 2, 2 * d * e - d * d).mean()
+
+
+def binding_loss(data: MotionData, R: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+    if len(data.pairs) == 0:
+        return torch.zeros(())
+    mi = data.moving["means"][data.pairs[:, 0]] @ R.T + tr
+    sj = data.static["means"][data.pairs[:, 1]]
+    return (((mi - sj).norm(dim=-1) - data.rest) / data.config.binding_sigma_m).pow(2).mean()
+
+
+def smooth_loss(data: MotionData, xi: torch.Tensor, xi_prev: torch.Tensor) -> torch.Tensor:
+    c = data.config
+    d = xi - xi_prev
+    return (d[..., :3] / c.smooth_sigma_rad).pow(2).sum(-1).mean() + \
+        (d[..., 3:] / c.smooth_sigma_m).pow(2).sum(-1).mean()
+
+
+def render_loss(data: MotionData, t: int, R: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+    rgb, alpha, part, _ = render(data, R, tr)
+    v = data.valid[t]
+    if not bool(v.any()):
+        return torch.zeros(())
+    c = data.config
+    colour = (rgb - data.frames[t]).abs().mean(-1)
+    shown = v & (alpha.detach() > 0.5)
+    l_rgb = colour[shown].mean() / c.rgb_sigma if bool(shown.any()) else torch.zeros(())
+    l_sil = ((part - data.part_masks[t])[v] / c.silhouette_sigma).pow(2).mean()
+    return l_rgb + l_sil
+
+
+def frame_loss(data: MotionData, t: int, xi: torch.Tensor, xi_prev: torch.Tensor,
+               with_render: bool) -> tuple[torch.Tensor, dict[str, float]]:
+    """The per-frame objective at frame t for parameters xi [6]."""
+    c = data.config
+    R, tr = pose_matrices(xi, data.centre)
+    terms = {}
+    if c.use_tracking and c.w_tracks > 0:
+        terms["tracks"] = c.w_tracks * track_loss(data, t, R, tr)
+    if c.use_binding and c.w_binding > 0:
+        terms["binding"] = c.w_binding * binding_loss(data, R, tr)
+    terms["smooth"] = c.w_smooth * smooth_loss(data, xi, xi_prev)
+    if with_render and c.use_rendering and c.w_rec > 0:
+        terms["render"] = c.w_rec * render_loss(data, t, R, tr)
+    total = sum(terms.values())
+    return total, {k: float(v.detach()) for k, v in terms.items()}
+
+
+def _lbfgs(loss_fn, x: torch.Tensor, iterations: int) -> torch.Tensor:
+    x = x.clone().requires_grad_()
+    opt = torch.optim.LBFGS([x], lr=1.0, max_iter=iterations, history_size=20,
+                            line_search_fn="strong_wolfe", tolerance_grad=1e-9,
+                            tolerance_change=1e-12)
+
+    def closure():
+        opt.zero_grad()
+        loss = loss_fn(x)
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return x.detach()
+
+
+def refine_track_points(data: MotionData, motion: "FrameMotion", origin: np.ndarray,
+                        rays: np.ndarray, iterations: int) -> tuple[np.ndarray, "FrameMotion"]:
+    """Bundle adjustment of the dynamic tracks' 3D points with the per-frame motion.
+
+    A point lifted with the rendered depth is off along its ray where the surface is seen at
+    a grazing angle (the expected depth of overlapping Gaussians leans toward the camera).
+    Each point may slide along its frame-0 ray (x_k = origin + z_k ray_k, camera-z scaled
+    rays) while the poses xi(t) of every frame are re-fitted to all the tracks at once; a
+    prior of ``depth_prior_m`` on the change of z_k fixes the single-view depth/scale gauge.
+
+    Returns the refined points [M, 3] and motion.
+    """
+    c = data.config
+    T = data.num_frames
+    o = torch.as_tensor(origin, dtype=torch.float32)
+    r = torch.as_tensor(rays, dtype=torch.float32)
+    x0 = data.track_x.clone()
+    z0 = ((x0 - o) * r).sum(-1) / (r * r).sum(-1)
+    xi0 = torch.as_tensor(motion.xi, dtype=torch.float32)
+    M = len(z0)
+
+    def loss_fn(p):
+        dz, xi = p[:M], p[M:].view(T - 1, 6)
+        data.track_x = o + (z0 + dz)[:, None] * r
+        xi_all = torch.cat([torch.zeros(1, 6), xi])
+        R, tr = pose_matrices(xi_all, data.centre)
+        loss = sum(track_loss(data, t, R[t], tr[t]) for t in range(1, T)) / (T - 1)
+        loss = loss + c.w_smooth * smooth_loss(data, xi_all[1:], xi_all[:-1]) / c.w_tracks
+        return loss + (dz / c.depth_prior_m).pow(2).mean()
+
+    p0 = torch.cat([torch.zeros(M), xi0[1:].reshape(-1)])
+    p = _lbfgs(loss_fn, p0, iterations)
+    data.track_x = (o + (z0 + p[:M])[:, None] * r).detach()
+    xi = torch.cat([torch.zeros(1, 6), p[M:].view(T - 1, 6)])
+    R, tr = pose_matrices(xi, data.centre)
+    return data.track_x.double().numpy(), FrameMotion(xi.double().numpy(), to_matrix(R, tr),
+                                                      motion.terms)
+
+
+@dataclass
+class FrameMotion:
+    """Per-frame result of :func:`solve_frames`.
+
+    Attributes:
+        xi: [T, 6] parameters (rotation vector, translation) about ``centre``.
+        poses: [T, 4, 4] world-frame part motion relative to frame 0.
+        terms: per frame, the final value of each loss term.
+    """
+
+    xi: np.ndarray
+    poses: np.ndarray
+    terms: list[dict[str, float]]
+
+
+def solve_frames(data: MotionData, with_render: bool = True,
+                 render_frames: np.ndarray | None = None) -> FrameMotion:
+    """Frame-by-frame solve (frame 0 is the identity), each warm-started from the previous
+    frame extrapolated at constant velocity. The rendering loss is used on ``render_frames``
+    ([T] bool; default all): frames where the part has not moved yet need none."""
+    c = data.config
+    T = data.num_frames
+    xi = torch.zeros(T, 6)
+    terms: list[dict[str, float]] = [{}]
+    for t in range(1, T):
+        prev = xi[t - 1]
+        guess = prev + (prev - xi[t - 2]) if t >= 2 else prev.clone()
+        x = guess
+        if c.track_iterations:
+            x = _lbfgs(lambda p: frame_loss(data, t, p, prev, False)[0], x, c.track_iterations)
+        rendered = with_render and (render_frames is None or bool(render_frames[t]))
+        if rendered and c.use_rendering and c.render_iterations:
+            x = x.clone().requires_grad_()
+            opt = torch.optim.Adam([x], lr=c.render_lr)
+            for _ in range(c.render_iterations):
+                opt.zero_grad()
+                loss, _ = frame_loss(data, t, x, prev, True)
+                loss.backward()
+                opt.step()
+            x = x.detach()
+        with torch.no_grad():
+            _, tm = frame_loss(data, t, x, prev, rendered)
+        xi[t] = x
+        terms.append(tm)
+    R, tr = pose_matrices(xi, data.centre)
+    return FrameMotion(xi.double().numpy(), to_matrix(R, tr), terms)

@@ -1,0 +1,225 @@
+"""Stage I end to end (SPEC §3.2): from the observations to the articulation.
+
+:func:`reconstruct_object` is a pure function of the scene's inputs (Gaussians, mesh, camera)
+and the :class:`~arthoi.perception.observe.Observations`; it never reads ``gt/``.
+
+1. tracks on the object split into dynamic / static (tau_f); too few dynamic ones: no motion;
+2. dense part masks M^d(t) prompted by them;
+3. the dynamic tracks lifted to 3D with frame 0's rendered depth; a first, render-free
+   per-frame motion from them;
+4. per-Gaussian labels voted from the masks over frame 0 and the moved frames (visibility-
+   aware), made consistent over the mesh's rigid pieces;
+5. the quasi-static binding pairs; the per-frame motion with every loss;
+6. the joint chosen from the per-frame motion, then re-optimised in its own parameters.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from arthoi.config import Config
+from arthoi.scene.format import Scene
+from arthoi.stage1.joint import ArticulationError, Joint, choose_joint, refine_joint
+from arthoi.stage1.labels import LabelVotes, binding_pairs, group_by_components, vote_labels
+from arthoi.stage1.motion import FrameMotion, prepare, refine_track_points, solve_frames
+from arthoi.stage1.segment import (TrackClasses, classify_tracks, moved_frames, part_masks,
+                                   part_prompts, part_regions)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Stage1Result:
+    """The recovered articulation (world frame).
+
+    Attributes:
+        labels: [N] bool per object Gaussian, True = moving part.
+        label_confidence: [N] share of the winning votes (0.5 where propagated).
+        joint: the articulation (type, axis, pivot, states [T], poses [T, 4, 4]).
+        frame_motion: the per-frame motion before the joint fit (step 5).
+        evidence: the joint-type evidence (residuals, rotation, travel, reason).
+        stats: counts (tracks, pairs, observed Gaussians) and final loss terms.
+        timings: seconds per step.
+    """
+
+    labels: np.ndarray
+    label_confidence: np.ndarray
+    joint: Joint
+    frame_motion: FrameMotion
+    evidence: dict
+    stats: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+
+def surface_depth(g, camera, px: np.ndarray, min_opacity: float = 0.3,
+                  reach: float = 2.0) -> np.ndarray:
+    """Camera depth [M] of the first Gaussian surface along the rays of pixels px [M, 2]
+    (inf where none): each ray is intersected with the plane of every flat Gaussian near it
+    (normal = its thinnest axis) and the nearest hit within ``reach`` sigmas of its centre is
+    kept. Unlike the rendered expected depth, this does not lean toward the camera where a
+    surface is seen at a grazing angle."""
+    from scipy.spatial.transform import Rotation
+
+    Tcw = camera.T_cw
+    mc = g.means @ Tcw[:3, :3].T + Tcw[:3, 3]  # camera frame
+    q = g.quats / np.linalg.norm(g.quats, axis=1, keepdims=True)
+    R = Rotation.from_quat(np.concatenate([q[:, 1:], q[:, :1]], 1)).as_matrix()
+    Rc = np.einsum("ij,njk->nik", Tcw[:3, :3], R)  # Gaussian axes in the camera frame
+    sc = g.scales
+    thin = np.argmin(sc, 1)
+    normal = Rc[np.arange(len(sc)), :, thin]
+    ok_g = g.opacities >= min_opacity
+    rays = np.linalg.solve(camera.K, np.concatenate([px, np.ones((len(px), 1))], 1).T).T
+    out = np.full(len(px), np.inf)
+    big = sc.max(1)
+    for i, r in enumerate(rays):
+        rn = r / np.linalg.norm(r)
+        along = mc @ rn
+        perp = np.linalg.norm(mc - along[:, None] * rn, axis=1)
+        cand = np.nonzero(ok_g & (perp < reach * big) & (along > 0))[0]
+        if len(cand) == 0:
+            continue
+        n = normal[cand]
+        den = n @ r
+        good = np.abs(den) > 1e-6
+        z = np.where(good, (n * mc[cand]).sum(1) / np.where(good, den, 1.0), np.inf)
+        hit = z[:, None] * r - mc[cand]
+        local = np.einsum("nij,ni->nj", Rc[cand], hit) / sc[cand]
+        inside = good & (z > 0) & ((local ** 2).sum(1) <= reach ** 2)
+        if inside.any():
+            out[i] = z[inside].min()
+    return out
+
+
+def lift_tracks(classes: TrackClasses, tracks, g, camera,
+                alpha0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points [M, 3] of the dynamic tracks on the Gaussians' surface in frame 0, the
+    [M] bool of those with a surface inside the silhouette, and their rays [M, 3] (world
+    directions scaled to unit camera depth, from the camera centre)."""
+    ids = classes.dynamic_ids
+    px = tracks.xy[0, ids].astype(np.float64)
+    H, W = alpha0.shape
+    c = np.clip(np.round(px).astype(int), 0, [W - 1, H - 1])
+    z = surface_depth(g, camera, px)
+    ok = np.isfinite(z) & (alpha0[c[:, 1], c[:, 0]] > 0.9)
+    z = np.where(ok, z, 1.0)
+    ray = np.linalg.solve(camera.K, np.concatenate([px, np.ones((len(px), 1))], 1).T).T
+    Twc = camera.T_wc
+    return (ray * z[:, None]) @ Twc[:3, :3].T + Twc[:3, 3], ok, ray @ Twc[:3, :3].T
+
+
+def _load_mesh(scene: Scene):
+    if scene.object_mesh is None:
+        return None
+    import trimesh
+
+    return trimesh.load(scene.object_mesh, force="mesh")
+
+
+def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage1Result:
+    """Run Stage I on a scene's observations (see the module docstring).
+
+    Raises:
+        ArticulationError: the video shows no motion of the object, or no single joint
+            explains it (the message gives the evidence).
+    """
+    from arthoi.perception.object_view import render_object
+    from arthoi.scene.gaussians import read_gaussians_ply
+
+    cfg = config or Config()
+    c = cfg.stage1
+    c.validate()
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name):
+        nonlocal clock
+        now = time.perf_counter()
+        timings[name] = now - clock
+        clock = now
+
+    g = read_gaussians_ply(scene.object_gaussians)
+    cam = scene.camera
+    tracks, hm = obs.tracks, obs.human_masks
+    classes = classify_tracks(tracks, obs.object_mask, hm[0], c)
+    n_dyn, n_obj = int(classes.dynamic.sum()), len(classes.object_ids)
+    if n_dyn < c.min_dynamic_tracks:
+        biggest = float(classes.displacement.max()) if n_obj else 0.0
+        raise ArticulationError(
+            f"{scene.video}: the video shows no motion of the object: {n_dyn} of {n_obj} "
+            f"object tracks moved more than tau_f = {classes.threshold_px:.1f} px (largest "
+            f"displacement {biggest:.1f} px; at least {c.min_dynamic_tracks} needed)")
+    whole = (n_obj - n_dyn) < c.free_static_fraction * n_obj
+    moved = moved_frames(tracks, classes, c)
+    lap("classify")
+
+    pm = part_masks(obs.frames, tracks, classes, obs.object_mask, hm, cfg.masks)
+    pos, _ = part_prompts(tracks, classes)
+    H, W = obs.object_mask.shape
+    regions = part_regions(obs.object_mask, pos, max(4, int(round(0.03 * max(H, W)))))
+    lap("part_masks")
+
+    track_x, ok, rays = lift_tracks(classes, tracks, g, cam, obs.object_alpha)
+    dyn = classes.dynamic_ids[ok]
+    track_x, rays = track_x[ok], rays[ok]
+    track_px, track_vis = tracks.xy[:, dyn], tracks.visible[:, dyn]
+    mesh = _load_mesh(scene)
+
+    def labels_from(votes: LabelVotes) -> np.ndarray:
+        if whole:
+            return np.ones(len(g), bool)
+        return group_by_components(g.means, votes, mesh)
+
+    depth0 = render_object(g, cam, scale_factor=c.depth_scale_factor).depth[0]
+    votes = vote_labels(g.means, cam, pm, hm, depth0, config=c)
+    labels = labels_from(votes)
+    no_pairs = np.zeros((0, 2), np.int64)
+    data = prepare(g, labels, cam, obs.frames, pm, hm, regions, track_x, track_px, track_vis,
+                   no_pairs, c)
+    first = solve_frames(data, with_render=False) if c.use_tracking else None
+    if first is not None and c.bundle_iterations:
+        track_x, first = refine_track_points(data, first, cam.center, rays, c.bundle_iterations)
+    lap("first_motion")
+
+    if first is not None and moved.any() and not whole:
+        ids = np.nonzero(moved)[0]
+        frames = ids[np.linspace(0, len(ids) - 1, min(c.vote_frames, len(ids))).round()
+                     .astype(int)]
+        frames = np.unique(frames)
+        depths = render_object(g, cam, labels, first.poses[frames],
+                               scale_factor=c.depth_scale_factor).depth
+        votes = vote_labels(g.means, cam, pm, hm, depth0, frames, first.poses, depths, c)
+        labels = labels_from(votes)
+    lap("labels")
+
+    pairs = no_pairs
+    if c.use_binding and not whole:
+        disp = classes.displacement[classes.dynamic]
+        q = np.quantile(disp, c.quasi_static_quantile)
+        if q < c.quasi_static_ratio * np.median(disp):
+            hinge = tracks.xy[0, classes.dynamic_ids[disp <= q]]
+            pairs = binding_pairs(g.means, labels, cam, depth0, hinge,
+                                  1.5 * cfg.tracks.grid_step, c)
+    data = prepare(g, labels, cam, obs.frames, pm, hm, regions, track_x, track_px, track_vis,
+                   pairs, c)
+    motion = solve_frames(data, with_render=True, render_frames=moved)
+    lap("frame_motion")
+
+    joint, evidence = choose_joint(motion.poses, g.means[labels], whole, c)
+    joint = refine_joint(data, joint, moved)
+    lap("joint")
+    stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),
+             "binding_pairs": int(len(data.pairs)), "moving_gaussians": int(labels.sum()),
+             "gaussians": len(g), "observed_gaussians": int(votes.observed.sum()),
+             "moved_frames": int(moved.sum()), "tau_f_px": classes.threshold_px,
+             "final_terms": motion.terms[-1] if motion.terms else {}}
+    log.info("stage I: %s, %s", joint.type, ", ".join(f"{k} {v:.1f} s"
+                                                     for k, v in timings.items()))
+    return Stage1Result(labels, votes.confidence, joint, motion, evidence, stats, timings)
+
+
+__all__ = ["ArticulationError", "Stage1Result", "lift_tracks", "reconstruct_object"]

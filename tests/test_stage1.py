@@ -1,0 +1,187 @@
+"""Stage I: metrics on hand-made cases, the joint fit on synthetic motions, exports loaded in
+MuJoCo, config files, and the whole stage on the small generated scene (gt/ deleted)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from arthoi.config import Config, Stage1Config, load_config
+from arthoi.errors import ArthoiError
+from arthoi.geometry import axis_angle_matrix, make_se3, prismatic_pose, revolute_pose
+from arthoi.metrics.articulation import (articulation_metrics, axis_direction_error_deg,
+                                         axis_position_error_m, part_label_iou,
+                                         rotation_errors_deg, state_errors)
+from arthoi.stage1.joint import ArticulationError, Joint, choose_joint
+
+
+def test_rotation_error_known_angles():
+    g = np.stack([revolute_pose([0, 0, 1], [0, 0, 0], a) for a in (0.0, 0.3, 0.6)])
+    p = np.stack([revolute_pose([0, 0, 1], [1, 2, 0], a) for a in (0.0, 0.3 + np.radians(5),
+                                                                    0.6 - np.radians(2))])
+    np.testing.assert_allclose(rotation_errors_deg(p, g), [0, 5, 2], atol=1e-6)
+    # Relative to frame 0: a constant offset of every pose is no error.
+    off = make_se3(axis_angle_matrix([1, 0, 0], 0.4), [0.1, 0, 0])
+    np.testing.assert_allclose(rotation_errors_deg(g @ off, g), 0, atol=1e-6)
+
+
+def test_axis_errors_known_values():
+    assert axis_direction_error_deg([0, 0, 1], [0, 0, -1]) == pytest.approx(0.0)
+    assert axis_direction_error_deg([0, 0, 1], [0, np.sin(0.1), np.cos(0.1)]) == \
+        pytest.approx(np.degrees(0.1))
+    # Skew lines: x axis through the origin and y axis through (0, 0, 2): 2 m apart.
+    assert axis_position_error_m([0, 0, 0], [1, 0, 0], [0, 0, 2], [0, 1, 0]) == pytest.approx(2)
+    # Parallel lines 0.3 m apart; the point along the line does not matter.
+    assert axis_position_error_m([0, 0, 5], [0, 0, 1], [0.3, 0, -1], [0, 0, -1]) == \
+        pytest.approx(0.3)
+
+
+def test_state_error_and_iou():
+    # Flipped axis and states are the same joint; both compared relative to frame 0.
+    np.testing.assert_allclose(state_errors([0, -0.5, -1.0], [0, 0, -1], [0.2, 0.7, 1.1],
+                                            [0, 0, 1]), [0, 0, 0.1], atol=1e-9)
+    assert part_label_iou(np.array([1, 1, 0, 0], bool), np.array([1, 0, 1, 0], bool)) == \
+        pytest.approx(1 / 3)
+    assert part_label_iou(np.zeros(3, bool), np.zeros(3, bool)) == 1.0
+
+
+def _revolute_motion(T=20, noise=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    axis = np.array([0.1, -0.2, 1.0])
+    axis /= np.linalg.norm(axis)
+    pivot = np.array([0.3, 0.1, 0.8])
+    th = np.linspace(0, 1.2, T)
+    poses = np.stack([revolute_pose(axis, pivot, a) for a in th])
+    if noise:
+        for P in poses[1:]:
+            P[:3, :3] = axis_angle_matrix(rng.normal(size=3), noise) @ P[:3, :3]
+    pts = pivot + rng.uniform([-0.02, 0.0, -0.5], [0.02, 0.6, 0.5], (400, 3))
+    return axis, pivot, th, poses, pts
+
+
+def test_joint_fit_recovers_revolute_and_prismatic():
+    axis, pivot, th, poses, pts = _revolute_motion(noise=np.radians(0.5))
+    j, ev = choose_joint(poses, pts, whole_object=False)
+    assert j.type == "revolute" and ev["revolute_residual"] < ev["prismatic_residual"]
+    assert axis_direction_error_deg(j.axis, axis) < 1.0
+    assert axis_position_error_m(j.pivot, j.axis, pivot, axis) < 0.01
+    np.testing.assert_allclose(np.abs(j.states), th, atol=0.02)
+    d = np.array([0.0, 1.0, 0.2]) / np.linalg.norm([0.0, 1.0, 0.2])
+    sl = np.linspace(0, 0.3, 20)
+    j2, _ = choose_joint(np.stack([prismatic_pose(d, s) for s in sl]), pts, False)
+    assert j2.type == "prismatic" and axis_direction_error_deg(j2.axis, d) < 1e-6
+    np.testing.assert_allclose(np.abs(j2.states), sl, atol=1e-9)
+    j3, _ = choose_joint(poses, pts, whole_object=True)
+    assert j3.type == "free"
+
+
+def test_motion_of_two_joints_is_refused():
+    axis, pivot, th, poses, pts = _revolute_motion()
+    # Rotate about one axis, then about a perpendicular one far away: no single joint.
+    second = np.stack([revolute_pose([1, 0, 0], [0, 0, 3.0], a) for a in th])
+    with pytest.raises(ArticulationError, match="not explained by one joint"):
+        choose_joint(np.concatenate([poses, second @ poses[-1]]), pts, False)
+
+
+@pytest.mark.parametrize("kind", ["revolute", "prismatic", "free"])
+def test_exports_load_in_mujoco_and_reproduce_poses(tmp_path, kind):
+    import trimesh
+
+    from arthoi.export.articulated import write_articulated
+    from arthoi.export.check import mujoco_pose_errors
+    from arthoi.scene.format import Camera
+
+    axis, pivot, th, poses, _ = _revolute_motion(T=8)
+    if kind == "prismatic":
+        poses = np.stack([prismatic_pose(axis, s) for s in np.linspace(0, 0.3, 8)])
+        th = np.linspace(0, 0.3, 8)
+    if kind == "free":
+        poses = np.stack([make_se3(axis_angle_matrix([0, 0, 1], 0.1 * k), [0.05 * k, 0, 0])
+                          for k in range(8)])
+        th = np.zeros(8)
+    j = Joint(kind, axis, pivot, th, poses)
+    body = trimesh.creation.box([0.6, 0.5, 1.0])
+    body.apply_translation([0, -0.3, 0.5])
+    door = trimesh.creation.box([0.6, 0.02, 1.0])
+    door.apply_translation([0, 0.0, 0.5])
+    mesh = trimesh.util.concatenate([body, door])
+    means = np.concatenate([body.sample(500), door.sample(500)])
+    labels = np.r_[np.zeros(500, bool), np.ones(500, bool)]
+    cam = Camera(np.array([[200.0, 0, 64], [0, 200, 64], [0, 0, 1]]), np.eye(4), 128, 128)
+    write_articulated(tmp_path, j, labels, means, mesh, cam, {"type": kind})
+    for f in ("object.xml", "object.urdf"):
+        dt, dr = mujoco_pose_errors(tmp_path / f, th, poses)
+        assert dt < 1e-3 and dr < 0.1, (f, dt, dr)
+    rec = json.loads((tmp_path / "articulation.json").read_text())
+    assert rec["format"] == "arthoi.articulation/1" and rec["type"] == kind
+    assert np.load(tmp_path / "part_labels.npy").sum() == 500
+    if kind != "free":
+        moving = trimesh.load(tmp_path / "meshes" / "moving.obj", force="mesh")
+        assert moving.bounds[1, 1] < 0.02  # the door, not the body
+
+
+def test_config_file_round_trip_and_errors(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"stage1": {"tau_f": 0.03, "use_binding": False}}))
+    cfg = load_config(str(p))
+    assert cfg.stage1.tau_f == 0.03 and cfg.stage1.use_binding is False
+    assert Config.from_dict(cfg.to_dict()).to_dict() == cfg.to_dict()
+    for bad, msg in [({"stage9": {}}, "unknown section"), ({"stage1": {"tauf": 1}}, "unknown key"),
+                     ({"stage1": {"tau_f": "x"}}, "must be a float"),
+                     ({"stage1": {"tau_f": 0.9}}, "tau_f")]:
+        p.write_text(json.dumps(bad))
+        with pytest.raises(ArthoiError, match=msg):
+            load_config(str(p))
+    p.write_text("{not json")
+    with pytest.raises(ArthoiError, match="not a valid JSON"):
+        load_config(str(p))
+
+
+@pytest.fixture(scope="module")
+def stage1_run(small_scene, tmp_path_factory):
+    """Stage I on a copy of the small scene with gt/ deleted."""
+    from arthoi.run import run_scene
+
+    root = tmp_path_factory.mktemp("s1")
+    scene = root / "scene"
+    shutil.copytree(small_scene.root, scene)
+    shutil.rmtree(scene / "gt")
+    run_scene(scene, root / "run", log=lambda *a: None)
+    return root / "run"
+
+
+def test_stage1_on_generated_scene_without_gt(stage1_run, small_scene):
+    from arthoi.bench.stage1 import gt_articulation
+    from arthoi.export.check import mujoco_pose_errors
+
+    rec = json.loads((stage1_run / "articulation.json").read_text())
+    gt, gt_labels = gt_articulation(small_scene.root)
+    pred = {k: np.asarray(rec[k]) if k != "type" else rec[k]
+            for k in ("type", "axis", "pivot", "states", "part_poses")}
+    m = articulation_metrics(pred, gt, np.load(stage1_run / "part_labels.npy"), gt_labels)
+    assert m["type_correct"]
+    assert m["axis_direction_error_deg"] < 10.0
+    assert m["rotation_error_deg"] < 15.0
+    assert m["part_iou"] > 0.4
+    for f in ("object.xml", "object.urdf"):
+        dt, dr = mujoco_pose_errors(stage1_run / f, pred["states"], pred["part_poses"])
+        assert dt < 1e-3 and dr < 0.1
+    cfg = json.loads((stage1_run / "config.json").read_text())
+    assert cfg["stage1"]["tau_f"] == Stage1Config().tau_f
+
+
+def test_static_video_is_refused(small_scene, tmp_path):
+    """A video that shows no motion of the object: a clear error, not an articulation."""
+    from arthoi.perception.observe import observe
+    from arthoi.scene.format import load_scene
+    from arthoi.stage1.pipeline import reconstruct_object
+
+    scene = load_scene(small_scene.root)
+    obs = observe(scene)
+    obs.frames = np.repeat(obs.frames[:1], len(obs.frames), 0)
+    obs.tracks.xy[:] = obs.tracks.xy[:1]
+    with pytest.raises(ArticulationError, match="no motion of the object"):
+        reconstruct_object(scene, obs)
