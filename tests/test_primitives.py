@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from arthoi.geometry import make_se3, revolute_pose
@@ -57,3 +58,18 @@ def test_torch_sdf_equals_numpy_and_has_gradients():
     # The SDF gradient has unit norm away from edges.
     norms = xt.grad.norm(dim=1).numpy()
     assert np.median(np.abs(norms - 1)) < 1e-6
+
+
+@pytest.mark.parametrize("kind", ["box", "cylinder"])
+def test_faces_wind_counter_clockwise_seen_from_outside(kind):
+    """Renderers cull back faces: a face wound the other way is invisible from outside (the
+    camera then sees through it to the inside of the far face)."""
+    from arthoi.geometry import axis_angle_matrix, make_se3
+    from arthoi.priors.procedural.primitives import Primitive, primitive_mesh
+
+    pose = make_se3(axis_angle_matrix([1, 2, 3], 0.7), [0.3, -0.2, 1.0])
+    m = primitive_mesh(Primitive(kind, np.array([0.6, 0.022, 1.4]), pose, "wood"))
+    tri = m.vertices[m.faces]
+    wound = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    assert ((wound * m.normals[m.faces].mean(1)).sum(1) > 0).all()
+    assert ((wound * (tri.mean(1) - pose[:3, 3])).sum(1) > 0).all()

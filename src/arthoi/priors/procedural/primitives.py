@@ -54,10 +54,11 @@ def _box_mesh(size: np.ndarray) -> TriMesh:
     for axis in range(3):
         for sign in (-1.0, 1.0):
             u_ax, v_ax = [a for a in range(3) if a != axis]
-            if sign < 0:
-                u_ax, v_ax = v_ax, u_ax  # keep outward winding counter-clockwise
             n = np.zeros(3)
             n[axis] = sign
+            if np.cross(np.eye(3)[u_ax], np.eye(3)[v_ax]) @ n < 0:
+                # Counter-clockwise seen from outside: renderers cull the other side.
+                u_ax, v_ax = v_ax, u_ax
             base = len(verts)
             for du, dv in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
                 p = np.zeros(3)
