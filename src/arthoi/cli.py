@@ -125,7 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--suite", default="smoke",
                    help="perception: scene suite (smoke: one seed per category; standard: two)")
     b.add_argument("--ablations", action="store_true",
-                   help="stage1: also run without binding, tracking and rendering losses")
+                   help="stage1: also run without binding, tracking, rendering losses and as the "
+                        "single-stage joint optimisation")
     b.add_argument("--scenes", help="perception, stage1: folder of the suite's generated scenes "
                                     "(default bench-scenes/SUITE; made once, then reused)")
     b.set_defaults(func=_cmd_bench)

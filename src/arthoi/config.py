@@ -441,18 +441,36 @@ class Stage1Config:
     depth_scale_factor: float = 0.35
     """The depth maps of the visibility tests render the Gaussians shrunk by this factor
     (wide splats seen at a grazing angle pull the expected depth toward the camera)."""
+    vote_rounds: int = 2
+    """Rounds of voting on the moved frames, each with the depth rendered from the previous
+    round's labels."""
+    mask_vote_weight: float = 0.25
+    """Weight of a moved frame's part-mask vote (the prompted masks are the weaker evidence:
+    a track's vote weighs ``track_vote_weight``)."""
     frame0_vote_weight: float = 0.25
-    """Weight of frame 0's votes against a moved frame's: before it moves, the part is hard
+    """Weight of frame 0's mask votes against a moved frame's: before it moves, the part is hard
     to tell from the body it closes against, and its mask is the least reliable."""
+    track_vote_px: float = 2.5
+    """A motion hypothesis explains a frame-0 track when its median reprojection error over
+    the informative frames is below this (pixels)..."""
+    track_vote_margin_px: float = 1.5
+    """...and beats the other hypothesis by this much."""
+    track_vote_radius_px: float = 3.0
+    """A track votes for the Gaussians seen in frame 0 within this radius (pixels) of it."""
+    track_vote_weight: float = 4.0
+    """Weight of a track's vote, against 1 per moved frame of the mask votes."""
     label_neighbours: int = 8
     """Gaussians no frame saw take the label of this many nearest voted Gaussians (3D)."""
 
     # Quasi-static binding (SPEC §3.2.4).
     quasi_static_quantile: float = 0.15
-    """Dynamic tracks with the smallest displacement, this fraction, mark the hinge region."""
+    """Dynamic tracks with the smallest displacement, this fraction, mark the hinge region
+    (moving Gaussians near them in frame 0)..."""
     quasi_static_ratio: float = 0.5
     """...only when their displacement is below this fraction of the median dynamic track's:
     a sliding part has no quasi-static region, and no pairs are bound."""
+    quasi_static_max_m: float = 0.01
+    """...and, by the first motion estimate, move at most this much over the clip."""
     binding_radius: float = 0.02
     """Static partners within this fraction of the object's bounding-box diagonal."""
     max_binding_pairs: int = 2000
@@ -475,10 +493,14 @@ class Stage1Config:
     use_tracking: bool = True
     """Ablation switch: False drops L_tr (the first solve then starts from the previous
     frame and the rendering loss does all the work)."""
+    joint_optimisation: bool = False
+    """Ablation: the single-stage baseline, object and human optimised together (see
+    arthoi.stage1.joint_opt) instead of the object first. Needs a person in the video."""
     track_sigma: float = 0.003
     """Noise scale of a track's reprojection error, fraction of the image diagonal (~1 px)."""
     track_robust: float = 3.0
-    """Reprojection errors beyond this many sigmas count linearly (Huber)."""
+    """Scale (in sigmas) of the Cauchy-robust reprojection loss: errors well beyond it stop
+    pulling."""
     rgb_sigma: float = 0.1
     """Noise scale of the L1 colour error (colour in [0, 1])."""
     silhouette_sigma: float = 0.1
@@ -491,11 +513,16 @@ class Stage1Config:
     """Noise scale of its translation change between frames."""
     track_iterations: int = 25
     """L-BFGS steps per frame on the render-free terms (tracks, binding, smoothness)."""
-    bundle_iterations: int = 100
+    bundle_iterations: int = 0
     """L-BFGS steps of the bundle adjustment of the tracks' 3D points with the motion (0: the
     points stay where frame 0's rendered depth puts them)."""
     depth_prior_m: float = 0.03
     """Prior scale (metres) of a track point's move along its ray in that adjustment."""
+    later_tracks: bool = True
+    """Also use tracks seeded after frame 0 that land on the moving part (lifted at their
+    seed frame with the first motion): a part seen edge-on in frame 0 turns into view."""
+    later_track_max_px: float = 3.0
+    """...kept when the first motion reprojects them within this median error (pixels)."""
     render_iterations: int = 8
     """Adam steps per frame on the whole loss, with the rasteriser."""
     render_lr: float = 0.004
@@ -511,6 +538,9 @@ class Stage1Config:
     max_joint_residual: float = 0.05
     """Largest RMS distance between the per-frame motion and the best single joint, fraction
     of the part's bounding-box diagonal; beyond it no one joint explains the motion (error)."""
+    joint_track_iterations: int = 200
+    """L-BFGS steps fitting the joint's parameters to every frame's tracks at once (before the
+    rendering steps)."""
     joint_iterations: int = 40
     """Adam steps re-optimising the joint's own parameters over the whole clip."""
     joint_render_frames: int = 4

@@ -3,7 +3,9 @@
 For every scene of the suite (generated once, see :mod:`arthoi.bench.suites`): the
 observations (cached in the scene's priors/), then Stage I, and the metrics of SPEC §4
 (:mod:`arthoi.metrics.articulation`); with ``--ablations`` the same scenes also run without
-the binding loss, without the tracking loss and without the rendering loss, in the same run.
+the binding loss, without the tracking loss, without the rendering loss, and as the
+single-stage joint optimisation of object and human (scenes without a person skip it), in the
+same run.
 A scene where Stage I refuses (no motion, not one joint) counts as a wrong joint type.
 """
 
@@ -21,6 +23,7 @@ VARIANTS = {
     "no_binding": {"use_binding": False},
     "no_tracking": {"use_tracking": False},
     "no_rendering": {"use_rendering": False},
+    "joint_optimisation": {"joint_optimisation": True},
 }
 
 _COLS = [("type_correct", "type ok", "{}"), ("rotation_error_deg", "rot deg", "{:.2f}"),
@@ -59,6 +62,9 @@ def evaluate(scene_dir: Path, obs, config, scene=None) -> dict:
     m = articulation_metrics(pred, gt, r.labels, gt_labels)
     per_frame = articulation_metrics({**pred, "part_poses": r.frame_motion.poses}, gt)
     m["per_frame_rotation_error_deg"] = per_frame["rotation_error_deg"]
+    if r.first_poses is not None:
+        m["first_rotation_error_deg"] = articulation_metrics(
+            {**pred, "part_poses": r.first_poses}, gt)["rotation_error_deg"]
     m.update(time_s=dt, peak_mb=mem["peak_mb"], evidence=r.evidence, stats=r.stats)
     return m
 
@@ -114,6 +120,8 @@ def run_stage1_bench(suite_name: str, ablations: bool = False, json_path: str | 
         base = Config()
         obs = observe(scene, base)
         for v, changes in variants.items():
+            if changes.get("joint_optimisation") and obs.motion is None:
+                continue
             cfg = copy.deepcopy(base)
             for k, val in changes.items():
                 setattr(cfg.stage1, k, val)

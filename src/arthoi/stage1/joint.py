@@ -166,23 +166,53 @@ def _joint_poses(kind: str, u: torch.Tensor, p: torch.Tensor, s: torch.Tensor):
     return R, t
 
 
-def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
+def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=None,
+                 coupled: np.ndarray | None = None, render: bool = True) -> Joint:
     """Re-optimise the joint's own parameters (axis, pivot, one state per frame; state 0 held
     at 0) over the whole clip with the tracks, binding, smoothness and (on a few frames per
-    step) rendering losses. Free joints are returned as they are."""
+    step) rendering losses. Free joints are returned as they are. With a ``coupling`` (the
+    single-stage baseline) its per-frame parameters (``coupled`` [T, D], updated in place)
+    are optimised too, with its losses. ``render=False`` stops after the render-free fit."""
     c = data.config
-    if joint.type == "free" or c.joint_iterations == 0:
+    if joint.type == "free" or (c.joint_iterations == 0 and c.joint_track_iterations == 0):
         return joint
     T = data.num_frames
     u = torch.tensor(joint.axis, dtype=torch.float32, requires_grad=True)
     p = torch.tensor(joint.pivot, dtype=torch.float32, requires_grad=True)
     s_free = torch.tensor(joint.states[1:], dtype=torch.float32, requires_grad=True)
-    params = [u, s_free] + ([p] if joint.type == "revolute" else [])
-    opt = torch.optim.Adam(params, lr=c.joint_lr)
     sigma = c.smooth_sigma_rad if joint.type == "revolute" else c.smooth_sigma_m
     moved_ids = np.nonzero(moved)[0]
+    if c.use_tracking and c.joint_track_iterations:
+        # Render-free first: the tracks of every frame at once constrain the joint's few
+        # parameters far better than each frame's six.
+        def track_objective(v):
+            uu, pp, ss = v[:3], v[3:6], torch.cat([torch.zeros(1), v[6:]])
+            R, tr = _joint_poses(joint.type, uu, pp, ss)
+            loss = c.w_smooth * ((ss[1:] - ss[:-1]) / sigma).pow(2).mean()
+            loss = loss + c.w_tracks * sum(track_loss(data, t, R[t], tr[t])
+                                           for t in range(1, T)) / (T - 1)
+            if c.use_binding and c.w_binding > 0 and len(data.pairs):
+                loss = loss + c.w_binding * sum(binding_loss(data, R[t], tr[t])
+                                                for t in moved_ids) / max(len(moved_ids), 1)
+            return loss
+
+        from arthoi.stage1.motion import _lbfgs
+
+        v = _lbfgs(track_objective, torch.cat([u.detach(), p.detach(), s_free.detach()]),
+                   c.joint_track_iterations)
+        with torch.no_grad():
+            u.copy_(v[:3])
+            p.copy_(v[3:6])
+            s_free.copy_(v[6:])
+    params = [u, s_free] + ([p] if joint.type == "revolute" else [])
+    iterations = c.joint_iterations if render else 0
+    z = None
+    if coupling is not None:
+        z = torch.tensor(coupled, dtype=torch.float32, requires_grad=True)
+        params.append(z)
+    opt = torch.optim.Adam(params, lr=c.joint_lr)
     rng = np.random.default_rng(0)
-    for it in range(c.joint_iterations):
+    for _ in range(iterations):
         opt.zero_grad()
         s = torch.cat([torch.zeros(1), s_free])
         R, tr = _joint_poses(joint.type, u, p, s)
@@ -198,8 +228,13 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
             pick = rng.choice(moved_ids, size=k, replace=False)
             loss = loss + c.w_rec * sum(render_loss(data, int(t), R[t], tr[t])
                                         for t in pick) / k
+        if coupling is not None:
+            loss = loss + sum(sum(coupling.loss(t, z[t], R[t], tr[t]).values())
+                              for t in range(T)) / T
         loss.backward()
         opt.step()
+    if coupling is not None:
+        coupled[:] = z.detach().double().numpy()
     with torch.no_grad():
         s = torch.cat([torch.zeros(1), s_free]).double().numpy()
         axis = (u / u.norm()).double().numpy()

@@ -75,7 +75,8 @@ def _visible(camera: Camera, x: np.ndarray, depth: np.ndarray, tol: float):
 def vote_labels(means: np.ndarray, camera: Camera, part_masks: np.ndarray,
                 human_masks: np.ndarray, depth0: np.ndarray, frames: np.ndarray | None = None,
                 poses: np.ndarray | None = None, depths: np.ndarray | None = None,
-                config: Stage1Config = Stage1Config()) -> LabelVotes:
+                config: Stage1Config = Stage1Config(),
+                extra: tuple[np.ndarray, np.ndarray] | None = None) -> LabelVotes:
     """Label the object's Gaussians from the part masks.
 
     Args:
@@ -96,7 +97,7 @@ def vote_labels(means: np.ndarray, camera: Camera, part_masks: np.ndarray,
     uv0, _, vis0 = _visible(camera, means, depth0, tol)
     vis0 &= ~_lookup(human_masks[0], uv0, vis0, True)
     in0 = _lookup(part_masks[0], uv0, vis0, False)
-    w0 = config.frame0_vote_weight
+    w0 = config.frame0_vote_weight * config.mask_vote_weight
     part += w0 * (vis0 & in0)
     static += w0 * (vis0 & ~in0)
     if frames is not None and len(frames):
@@ -107,10 +108,15 @@ def vote_labels(means: np.ndarray, camera: Camera, part_masks: np.ndarray,
             seen = (on | front) & (np.linalg.norm(uvm - uv0, axis=1) >= config.vote_min_shift_px)
             seen &= ~_lookup(human_masks[t], uvm, seen, True)
             inside = _lookup(part_masks[t], uvm, seen, False)
-            # Moved with the part, a point on the part's visible surface is the part; one in
-            # front of what is seen, or seen where the part is not, cannot be.
-            part += seen & inside & on
-            static += seen & (front | ~inside)
+            # Moved with the part, a point on the part's visible surface where the part is seen
+            # is the part; one in front of that surface, or seen where the part is not, cannot
+            # be (it would hide what is seen).
+            wm = config.mask_vote_weight
+            part += wm * (seen & inside & on)
+            static += wm * (seen & (front | ~inside))
+    if extra is not None:
+        part += extra[0]
+        static += extra[1]
     observed = (part + static) > 0
     labels = part > static
     labels = propagate_labels(means, labels, observed, config.label_neighbours)
@@ -134,15 +140,18 @@ def propagate_labels(means: np.ndarray, labels: np.ndarray, observed: np.ndarray
 
 
 def binding_pairs(means: np.ndarray, labels: np.ndarray, camera: Camera, depth0: np.ndarray,
-                  hinge_px: np.ndarray, radius_px: float,
+                  hinge_px: np.ndarray, radius_px: float, poses: np.ndarray | None = None,
                   config: Stage1Config = Stage1Config()) -> np.ndarray:
     """Quasi-static binding (SPEC §3.2.4): the pair set E [P, 2] of (moving, static) Gaussian
     indices.
 
-    Moving Gaussians seen in frame 0 within ``radius_px`` of a hinge-region track (``hinge_px``
-    [M, 2], their frame-0 pixels) are paired with every static Gaussian within
-    ``binding_radius`` of the object's bounding-box diagonal, evenly subsampled to
-    ``max_binding_pairs``.
+    The hinge region is where the slowest dynamic tracks are (``hinge_px`` [M, 2], their
+    frame-0 pixels): moving Gaussians seen in frame 0 within ``radius_px`` of one. When a
+    first estimate of the motion is given (``poses`` [T, 4, 4]), only those it moves by at most
+    ``quasi_static_max_m`` count (slow in the image is not slow in 3D: the slowest tracks can
+    be a hand's width from the hinge, and binding them would hold the part shut). Each is
+    paired with every static Gaussian within ``binding_radius`` of the object's bounding-box
+    diagonal, evenly subsampled to ``max_binding_pairs``.
     """
     from scipy.spatial import cKDTree
 
@@ -154,6 +163,13 @@ def binding_pairs(means: np.ndarray, labels: np.ndarray, camera: Camera, depth0:
         return np.zeros((0, 2), np.int64)
     d, _ = cKDTree(hinge_px).query(uv[cand], k=1)
     moving = cand[d <= radius_px]
+    if poses is not None and len(moving):
+        x = means[moving]
+        travel = np.linalg.norm(np.einsum("tij,nj->tni", poses[:, :3, :3], x)
+                                + poses[:, None, :3, 3] - x[None], axis=-1).max(0)
+        moving = moving[travel <= config.quasi_static_max_m]
+    if len(moving) == 0:
+        return np.zeros((0, 2), np.int64)
     diag = float(np.linalg.norm(means.max(0) - means.min(0)))
     static_ids = np.nonzero(~labels)[0]
     tree = cKDTree(means[static_ids])
@@ -169,7 +185,7 @@ def binding_pairs(means: np.ndarray, labels: np.ndarray, camera: Camera, depth0:
 
 
 def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
-                        min_share: float = 0.75, samples: int = 3000) -> np.ndarray:
+                        min_share: float = 0.6, samples: int = 3000) -> np.ndarray:
     """Labels made consistent over the collision mesh's connected pieces.
 
     A mesh made of separate rigid pieces (a door slab, a handle, a carcass wall) says which
@@ -192,7 +208,7 @@ def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
     pts, owner = [], []
     for k, piece in enumerate(pieces):
         n = int(np.clip(samples * piece.area / mesh.area, 64, samples))
-        p = np.concatenate([piece.sample(n), piece.vertices])
+        p = np.concatenate([piece.sample(n, seed=k), piece.vertices])
         pts.append(p)
         owner.append(np.full(len(p), k))
     _, nn = cKDTree(np.concatenate(pts)).query(means, k=1)
@@ -204,3 +220,55 @@ def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
         if tot > 0 and max(part, static) >= min_share * tot:
             labels[sel] = part > static
     return labels
+
+
+def track_hypothesis_votes(means: np.ndarray, camera: Camera, depth0: np.ndarray,
+                           points: np.ndarray, pixels: np.ndarray, visible: np.ndarray,
+                           poses: np.ndarray, config: Stage1Config = Stage1Config()
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Flow evidence per Gaussian: which motion explains each frame-0 track.
+
+    Each object track seeded in frame 0 has a 3D point x (its frame-0 pixel on the object's
+    surface). Moved by the part's motion, P(t) x should reproject onto its tracked pixels if
+    it lies on the part; left where it is, if it is static. The hypothesis with the smaller
+    median error over the moved frames wins when it explains the track (within
+    ``track_vote_px``) and beats the other by ``track_vote_margin``; near the hinge both
+    explain it and neither wins. A winning track votes, with weight ``track_vote_weight``,
+    for every Gaussian seen in frame 0 within ``track_vote_radius_px`` of its pixel.
+
+    Args:
+        means: [N, 3] Gaussians (initial state). points: [M, 3] the tracks' world points.
+        pixels: [T, M, 2] and visible: [T, M] the tracks. poses: [T, 4, 4] the part's motion.
+    Returns:
+        (part, static) vote weights [N].
+    """
+    from scipy.spatial import cKDTree
+
+    N = len(means)
+    part, static = np.zeros(N), np.zeros(N)
+    if len(points) == 0:
+        return part, static
+    moved = np.einsum("tij,nj->tni", poses[:, :3, :3], points) + poses[:, None, :3, 3]
+    uv_m, _ = camera.project(moved)
+    uv_s, _ = camera.project(points)
+    e_m = np.linalg.norm(uv_m - pixels, axis=-1)
+    e_s = np.linalg.norm(uv_s[None] - pixels, axis=-1)
+    # Only frames where the hypotheses differ say anything.
+    informative = visible & (np.linalg.norm(uv_m - uv_s[None], axis=-1)
+                             >= config.vote_min_shift_px)
+    n = informative.sum(0)
+    med = lambda e: np.array([np.median(e[k, j]) if k.any() else np.inf  # noqa: E731
+                              for j, k in enumerate(informative.T)])
+    mm, ms = med(e_m), med(e_s)
+    ok = n >= 2
+    is_part = ok & (mm <= config.track_vote_px) & (mm + config.track_vote_margin_px <= ms)
+    is_static = ok & (ms <= config.track_vote_px) & (ms + config.track_vote_margin_px <= mm)
+    uv0, on0, _ = _depth_test(camera, means, depth0, config.visibility_tolerance_m)
+    seen = np.nonzero(on0)[0]
+    if len(seen) == 0:
+        return part, static
+    tree = cKDTree(uv0[seen])
+    for sel, out in ((is_part, part), (is_static, static)):
+        for js in tree.query_ball_point(uv_s[sel], config.track_vote_radius_px):
+            out[seen[js]] += config.track_vote_weight
+    return part, static

@@ -13,7 +13,7 @@ with Adam and the rasteriser. Every term is a mean of squared residuals over its
 - L_rec: L1 colour error of the rendered object (a per-channel gain/bias fitted on frame 0
   absorbs the shading the unlit Gaussians lack) plus the squared error of the rendered part's
   coverage against M^d(t), on the object's crop, person pixels excluded;
-- L_tr: Huber reprojection error of the dynamic tracks' 3D points (lifted from frame 0's
+- L_tr: Cauchy-robust reprojection error of the dynamic tracks' 3D points (lifted from frame 0's
   rendered depth) against their tracked pixels, visible frames only;
 - L_a: change of length of the bound (moving, static) pairs;
 - L_s: change of xi from the previous frame.
@@ -105,7 +105,8 @@ def _subset(g: Gaussians, mask: np.ndarray) -> dict[str, torch.Tensor]:
 def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray,
             part_masks: np.ndarray, human_masks: np.ndarray, regions: np.ndarray,
             track_x: np.ndarray, track_px: np.ndarray, track_vis: np.ndarray,
-            pairs: np.ndarray, config: Stage1Config = Stage1Config()) -> MotionData:
+            pairs: np.ndarray, config: Stage1Config = Stage1Config(),
+            centre: np.ndarray | None = None) -> MotionData:
     """Build :class:`MotionData`.
 
     Args:
@@ -114,6 +115,7 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
             (regions: where the object can be at t; the rendering loss looks only there).
         track_x: [M, 3] world points of the dynamic tracks; track_px [T, M, 2]; track_vis [T, M].
         pairs: [P, 2] binding pairs as indices into g (moving, static).
+        centre: [3] the motion parameters' centre (default: the moving Gaussians' mean).
     """
     import cv2
 
@@ -154,7 +156,8 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
             if len(pairs) else np.zeros(0))
     rest = rest[(np.stack([midx[pairs[:, 0]], sidx[pairs[:, 1]]], 1) >= 0).all(1)] \
         if len(pairs) else rest
-    centre = g.means[labels].mean(0) if labels.any() else g.means.mean(0)
+    if centre is None:
+        centre = g.means[labels].mean(0) if labels.any() else g.means.mean(0)
     f = lambda a, dt=torch.float32: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
     data = MotionData(static, moving, f(centre), f(K), f(camera.K), f(camera.T_cw),
                       (x0, y0, w, h), f(fr), f(pm), torch.as_tensor(va), f(np.ones(3)),
@@ -214,7 +217,8 @@ def track_loss(data: MotionData, t: int, R: torch.Tensor, tr: torch.Tensor) -> t
     e = (project(data, x) - data.track_px[t, vis]).norm(dim=-1) / (
         data.config.track_sigma * data.diag_px)
     d = data.config.track_robust
-    return torch.where(e < d, e ** 2, 2 * d * e - d * d).mean()
+    # Cauchy: a track that slid onto the hand or re-locked elsewhere stops pulling.
+    return (d * d * torch.log1p((e / d) ** 2)).mean()
 
 
 def binding_loss(data: MotionData, R: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
@@ -246,11 +250,16 @@ def render_loss(data: MotionData, t: int, R: torch.Tensor, tr: torch.Tensor) -> 
 
 
 def frame_loss(data: MotionData, t: int, xi: torch.Tensor, xi_prev: torch.Tensor,
-               with_render: bool) -> tuple[torch.Tensor, dict[str, float]]:
-    """The per-frame objective at frame t for parameters xi [6]."""
+               with_render: bool, coupling=None) -> tuple[torch.Tensor, dict[str, float]]:
+    """The per-frame objective at frame t for parameters xi [6] (plus ``coupling.dim``
+    parameters of a coupled model, see :mod:`arthoi.stage1.joint_opt`)."""
     c = data.config
+    extra, xi = xi[6:], xi[:6]
+    xi_prev = xi_prev[:6]
     R, tr = pose_matrices(xi, data.centre)
     terms = {}
+    if coupling is not None:
+        terms.update(coupling.loss(t, extra, R, tr))
     if c.use_tracking and c.w_tracks > 0:
         terms["tracks"] = c.w_tracks * track_loss(data, t, R, tr)
     if c.use_binding and c.w_binding > 0:
@@ -325,41 +334,59 @@ class FrameMotion:
         xi: [T, 6] parameters (rotation vector, translation) about ``centre``.
         poses: [T, 4, 4] world-frame part motion relative to frame 0.
         terms: per frame, the final value of each loss term.
+        coupled: [T, D] the coupled model's parameters (D = 0 without one).
     """
 
     xi: np.ndarray
     poses: np.ndarray
     terms: list[dict[str, float]]
+    coupled: np.ndarray | None = None
 
 
 def solve_frames(data: MotionData, with_render: bool = True,
-                 render_frames: np.ndarray | None = None) -> FrameMotion:
+                 render_frames: np.ndarray | None = None, coupling=None,
+                 init: np.ndarray | None = None) -> FrameMotion:
     """Frame-by-frame solve (frame 0 is the identity), each warm-started from the previous
     frame extrapolated at constant velocity. The rendering loss is used on ``render_frames``
-    ([T] bool; default all): frames where the part has not moved yet need none."""
+    ([T] bool; default all): frames where the part has not moved yet need none. A
+    ``coupling`` adds its parameters and losses to every frame's (frame 0 included: the
+    part stays at the identity there); its solution is in ``FrameMotion.coupled``. ``init``
+    [T, 4, 4] poses start each frame instead of the extrapolation."""
     c = data.config
     T = data.num_frames
-    xi = torch.zeros(T, 6)
+    dim = 6 + (coupling.dim if coupling is not None else 0)
+    xi = torch.zeros(T, dim)
+    if coupling is not None:
+        def loss0(p):
+            return frame_loss(data, 0, torch.cat([torch.zeros(6), p]), xi[0], False,
+                              coupling)[0]
+        xi[0, 6:] = _lbfgs(loss0, xi[0, 6:], max(c.track_iterations, 1))
     terms: list[dict[str, float]] = [{}]
     for t in range(1, T):
         prev = xi[t - 1]
         guess = prev + (prev - xi[t - 2]) if t >= 2 else prev.clone()
+        if init is not None:
+            guess = prev.clone()
+            guess[:6] = torch.as_tensor(xi_from_pose(init[t], data.centre.double().numpy()),
+                                        dtype=torch.float32)
         x = guess
         if c.track_iterations:
-            x = _lbfgs(lambda p: frame_loss(data, t, p, prev, False)[0], x, c.track_iterations)
+            x = _lbfgs(lambda p: frame_loss(data, t, p, prev, False, coupling)[0], x,
+                       c.track_iterations)
         rendered = with_render and (render_frames is None or bool(render_frames[t]))
         if rendered and c.use_rendering and c.render_iterations:
             x = x.clone().requires_grad_()
             opt = torch.optim.Adam([x], lr=c.render_lr)
             for _ in range(c.render_iterations):
                 opt.zero_grad()
-                loss, _ = frame_loss(data, t, x, prev, True)
+                loss, _ = frame_loss(data, t, x, prev, True, coupling)
                 loss.backward()
                 opt.step()
             x = x.detach()
         with torch.no_grad():
-            _, tm = frame_loss(data, t, x, prev, rendered)
+            _, tm = frame_loss(data, t, x, prev, rendered, coupling)
         xi[t] = x
         terms.append(tm)
-    R, tr = pose_matrices(xi, data.centre)
-    return FrameMotion(xi.double().numpy(), to_matrix(R, tr), terms)
+    R, tr = pose_matrices(xi[:, :6], data.centre)
+    return FrameMotion(xi[:, :6].double().numpy(), to_matrix(R, tr), terms,
+                       xi[:, 6:].double().numpy())

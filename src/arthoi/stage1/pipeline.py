@@ -22,9 +22,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from arthoi.config import Config
+from arthoi.errors import ArthoiError
 from arthoi.scene.format import Scene
 from arthoi.stage1.joint import ArticulationError, Joint, choose_joint, refine_joint
-from arthoi.stage1.labels import LabelVotes, binding_pairs, group_by_components, vote_labels
+from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
+                                  track_hypothesis_votes, vote_labels)
 from arthoi.stage1.motion import FrameMotion, prepare, refine_track_points, solve_frames
 from arthoi.stage1.segment import (TrackClasses, classify_tracks, moved_frames, part_masks,
                                    part_prompts, part_regions)
@@ -44,6 +46,8 @@ class Stage1Result:
         evidence: the joint-type evidence (residuals, rotation, travel, reason).
         stats: counts (tracks, pairs, observed Gaussians) and final loss terms.
         timings: seconds per step.
+        human_offsets: [T, 3] world offsets of the initial body, single-stage baseline only.
+        first_poses: [T, 4, 4] the first, label-free motion from the tracks (step 3).
     """
 
     labels: np.ndarray
@@ -53,21 +57,35 @@ class Stage1Result:
     evidence: dict
     stats: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
+    human_offsets: np.ndarray | None = None
+    first_poses: np.ndarray | None = None
 
 
-def surface_depth(g, camera, px: np.ndarray, min_opacity: float = 0.3,
-                  reach: float = 2.0) -> np.ndarray:
+def surface_depth(g, camera, px: np.ndarray, min_opacity: float = 0.3, reach: float = 2.0,
+                  pose_labels: tuple[np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Camera depth [M] of the first Gaussian surface along the rays of pixels px [M, 2]
-    (inf where none): each ray is intersected with the plane of every flat Gaussian near it
-    (normal = its thinnest axis) and the nearest hit within ``reach`` sigmas of its centre is
-    kept. Unlike the rendered expected depth, this does not lean toward the camera where a
-    surface is seen at a grazing angle."""
+    (inf where none), and the index [M] of the Gaussian hit (-1 where none).
+
+    Each ray is intersected with the plane of every flat Gaussian near it (normal = its
+    thinnest axis) and the nearest hit within ``reach`` sigmas of its centre is kept. Unlike
+    the rendered expected depth, this does not lean toward the camera where a surface is seen
+    at a grazing angle. ``pose_labels`` = (P [4, 4], labels [N] bool) moves the labelled
+    Gaussians by P first (the object at a later frame).
+    """
     from scipy.spatial.transform import Rotation
 
     Tcw = camera.T_cw
-    mc = g.means @ Tcw[:3, :3].T + Tcw[:3, 3]  # camera frame
+    means = np.asarray(g.means, np.float64)
     q = g.quats / np.linalg.norm(g.quats, axis=1, keepdims=True)
     R = Rotation.from_quat(np.concatenate([q[:, 1:], q[:, :1]], 1)).as_matrix()
+    if pose_labels is not None:
+        P, lab = pose_labels
+        means = means.copy()
+        means[lab] = means[lab] @ P[:3, :3].T + P[:3, 3]
+        R = R.copy()
+        R[lab] = np.einsum("ij,njk->nik", P[:3, :3], R[lab])
+    mc = means @ Tcw[:3, :3].T + Tcw[:3, 3]  # camera frame
     Rc = np.einsum("ij,njk->nik", Tcw[:3, :3], R)  # Gaussian axes in the camera frame
     sc = g.scales
     thin = np.argmin(sc, 1)
@@ -75,6 +93,7 @@ def surface_depth(g, camera, px: np.ndarray, min_opacity: float = 0.3,
     ok_g = g.opacities >= min_opacity
     rays = np.linalg.solve(camera.K, np.concatenate([px, np.ones((len(px), 1))], 1).T).T
     out = np.full(len(px), np.inf)
+    hit_id = np.full(len(px), -1, np.int64)
     big = sc.max(1)
     for i, r in enumerate(rays):
         rn = r / np.linalg.norm(r)
@@ -91,25 +110,73 @@ def surface_depth(g, camera, px: np.ndarray, min_opacity: float = 0.3,
         local = np.einsum("nij,ni->nj", Rc[cand], hit) / sc[cand]
         inside = good & (z > 0) & ((local ** 2).sum(1) <= reach ** 2)
         if inside.any():
-            out[i] = z[inside].min()
-    return out
+            k = np.argmin(np.where(inside, z, np.inf))
+            out[i], hit_id[i] = z[k], cand[k]
+    return out, hit_id
 
 
-def lift_tracks(classes: TrackClasses, tracks, g, camera,
+def _backproject(camera, px: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points [M, 3] at camera depths z [M] of pixels px [M, 2], and the rays [M, 3]
+    (world directions scaled to unit camera depth)."""
+    ray = np.linalg.solve(camera.K, np.concatenate([px, np.ones((len(px), 1))], 1).T).T
+    Twc = camera.T_wc
+    return (ray * z[:, None]) @ Twc[:3, :3].T + Twc[:3, 3], ray @ Twc[:3, :3].T
+
+
+def later_part_tracks(tracks, g, camera, labels: np.ndarray, poses: np.ndarray,
+                      exclude: np.ndarray, config) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks seeded after frame 0 that land on the moving part, as frame-0 points.
+
+    A track seeded at frame s is lifted onto the object's surface at s (the part moved by
+    P(s)); when the Gaussian it hits is a moving one, its point in the initial state is
+    P(s)^-1 X. It is kept when the motion explains it: moved by P(t), it reprojects within
+    ``later_track_max_px`` (median) of its tracked pixels. Returns (ids [K], points [K, 3]).
+    """
+    from arthoi.geometry import invert_se3
+
+    cand = np.nonzero((tracks.query_frame > 0)
+                      & (tracks.visible.sum(0) >= config.min_visible_frames))[0]
+    cand = np.setdiff1d(cand, exclude)
+    ids, pts = [], []
+    for s in np.unique(tracks.query_frame[cand]):
+        sel = cand[tracks.query_frame[cand] == s]
+        sel = sel[tracks.visible[s, sel]]
+        if len(sel) == 0:
+            continue
+        z, hit = surface_depth(g, camera, tracks.xy[s, sel].astype(np.float64),
+                               pose_labels=(poses[s], labels))
+        on = np.isfinite(z) & (hit >= 0)
+        on[on] &= labels[hit[on]]
+        if not on.any():
+            continue
+        X, _ = _backproject(camera, tracks.xy[s, sel[on]].astype(np.float64), z[on])
+        Pinv = invert_se3(poses[s])
+        x0 = X @ Pinv[:3, :3].T + Pinv[:3, 3]
+        moved = np.einsum("tij,nj->tni", poses[:, :3, :3], x0) + poses[:, None, :3, 3]
+        uv, _ = camera.project(moved)
+        err = np.linalg.norm(uv - tracks.xy[:, sel[on]], axis=-1)
+        vis = tracks.visible[:, sel[on]]
+        med = np.array([np.median(e[v]) if v.any() else np.inf for e, v in zip(err.T, vis.T)])
+        keep = med <= config.later_track_max_px
+        ids.append(sel[on][keep])
+        pts.append(x0[keep])
+    if not ids:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    return np.concatenate(ids), np.concatenate(pts)
+
+
+def lift_tracks(ids: np.ndarray, tracks, g, camera,
                 alpha0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World points [M, 3] of the dynamic tracks on the Gaussians' surface in frame 0, the
-    [M] bool of those with a surface inside the silhouette, and their rays [M, 3] (world
+    """World points [M, 3] of the frame-0 tracks ``ids`` on the Gaussians' surface, the [M]
+    bool of those with a surface inside the silhouette, and their rays [M, 3] (world
     directions scaled to unit camera depth, from the camera centre)."""
-    ids = classes.dynamic_ids
     px = tracks.xy[0, ids].astype(np.float64)
     H, W = alpha0.shape
     c = np.clip(np.round(px).astype(int), 0, [W - 1, H - 1])
-    z = surface_depth(g, camera, px)
+    z, _ = surface_depth(g, camera, px)
     ok = np.isfinite(z) & (alpha0[c[:, 1], c[:, 0]] > 0.9)
-    z = np.where(ok, z, 1.0)
-    ray = np.linalg.solve(camera.K, np.concatenate([px, np.ones((len(px), 1))], 1).T).T
-    Twc = camera.T_wc
-    return (ray * z[:, None]) @ Twc[:3, :3].T + Twc[:3, 3], ok, ray @ Twc[:3, :3].T
+    X, rays = _backproject(camera, px, np.where(ok, z, 1.0))
+    return X, ok, rays
 
 
 def _load_mesh(scene: Scene):
@@ -163,9 +230,10 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
     regions = part_regions(obs.object_mask, pos, max(4, int(round(0.03 * max(H, W)))))
     lap("part_masks")
 
-    track_x, ok, rays = lift_tracks(classes, tracks, g, cam, obs.object_alpha)
+    obj_x, obj_ok, obj_rays = lift_tracks(classes.object_ids, tracks, g, cam, obs.object_alpha)
+    ok = obj_ok[classes.dynamic]
     dyn = classes.dynamic_ids[ok]
-    track_x, rays = track_x[ok], rays[ok]
+    track_x, rays = obj_x[classes.dynamic][ok], obj_rays[classes.dynamic][ok]
     track_px, track_vis = tracks.xy[:, dyn], tracks.visible[:, dyn]
     mesh = _load_mesh(scene)
 
@@ -177,25 +245,55 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
     depth0 = render_object(g, cam, scale_factor=c.depth_scale_factor).depth[0]
     votes = vote_labels(g.means, cam, pm, hm, depth0, config=c)
     labels = labels_from(votes)
+    # A first motion from the tracks alone (their own centre), fitted with a joint: it needs
+    # no labels, and the labels are then voted with it.
     no_pairs = np.zeros((0, 2), np.int64)
     data = prepare(g, labels, cam, obs.frames, pm, hm, regions, track_x, track_px, track_vis,
-                   no_pairs, c)
+                   no_pairs, c, centre=track_x.mean(0) if len(track_x) else None)
     first = solve_frames(data, with_render=False) if c.use_tracking else None
     if first is not None and c.bundle_iterations:
         track_x, first = refine_track_points(data, first, cam.center, rays, c.bundle_iterations)
+    first_poses = None
+    if first is not None:
+        first_poses = first.poses
+        if not whole and len(track_x) >= 3:
+            try:
+                j0, _ = choose_joint(first.poses, track_x, False, c)
+                first_poses = refine_joint(data, j0, moved, render=False).poses
+            except ArticulationError:
+                pass  # judged again on the final per-frame motion
     lap("first_motion")
 
-    if first is not None and moved.any() and not whole:
+    if first_poses is not None and moved.any() and not whole:
         ids = np.nonzero(moved)[0]
         frames = ids[np.linspace(0, len(ids) - 1, min(c.vote_frames, len(ids))).round()
                      .astype(int)]
         frames = np.unique(frames)
-        depths = render_object(g, cam, labels, first.poses[frames],
-                               scale_factor=c.depth_scale_factor).depth
-        votes = vote_labels(g.means, cam, pm, hm, depth0, frames, first.poses, depths, c)
-        labels = labels_from(votes)
+        oid = classes.object_ids[obj_ok]
+        flow = track_hypothesis_votes(g.means, cam, depth0, obj_x[obj_ok], tracks.xy[:, oid],
+                                      tracks.visible[:, oid], first_poses, c)
+        labels = labels_from(vote_labels(g.means, cam, pm, hm, depth0, config=c, extra=flow))
+        # The moved frames' visibility depends on the labels: vote, re-render, vote again.
+        for _ in range(c.vote_rounds):
+            depths = render_object(g, cam, labels, first_poses[frames],
+                                   scale_factor=c.depth_scale_factor).depth
+            votes = vote_labels(g.means, cam, pm, hm, depth0, frames, first_poses, depths, c,
+                                extra=flow)
+            labels = labels_from(votes)
     lap("labels")
 
+    n_later = 0
+    if first_poses is not None and c.later_tracks:
+        later, later_x = later_part_tracks(tracks, g, cam, labels, first_poses, dyn, c)
+        n_later = len(later)
+        track_x = np.concatenate([track_x, later_x])
+        track_px = np.concatenate([track_px, tracks.xy[:, later]], 1)
+        track_vis = np.concatenate([track_vis, tracks.visible[:, later]], 1)
+
+    if not labels.any():
+        raise ArticulationError(
+            f"{scene.video}: {n_dyn} object tracks move, but no Gaussian of the object could be "
+            f"attributed to the moving part (the tracks' motion and the part masks disagree)")
     pairs = no_pairs
     if c.use_binding and not whole:
         disp = classes.displacement[classes.dynamic]
@@ -203,23 +301,35 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
         if q < c.quasi_static_ratio * np.median(disp):
             hinge = tracks.xy[0, classes.dynamic_ids[disp <= q]]
             pairs = binding_pairs(g.means, labels, cam, depth0, hinge,
-                                  1.5 * cfg.tracks.grid_step, c)
+                                  1.5 * cfg.tracks.grid_step, first_poses, c)
     data = prepare(g, labels, cam, obs.frames, pm, hm, regions, track_x, track_px, track_vis,
                    pairs, c)
-    motion = solve_frames(data, with_render=True, render_frames=moved)
+    coupling = None
+    if c.joint_optimisation:
+        from arthoi.stage1.joint_opt import HumanCoupling
+
+        if obs.motion is None:
+            raise ArthoiError(f"{scene.video}: stage1.joint_optimisation optimises the object "
+                              "and the person together, but the video has no person")
+        coupling = HumanCoupling.build(data, obs.motion, pm)
+    motion = solve_frames(data, with_render=True, render_frames=moved, coupling=coupling,
+                          init=first_poses)
     lap("frame_motion")
 
     joint, evidence = choose_joint(motion.poses, g.means[labels], whole, c)
-    joint = refine_joint(data, joint, moved)
+    joint = refine_joint(data, joint, moved, coupling, motion.coupled)
     lap("joint")
     stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),
+             "later_tracks": n_later,
              "binding_pairs": int(len(data.pairs)), "moving_gaussians": int(labels.sum()),
              "gaussians": len(g), "observed_gaussians": int(votes.observed.sum()),
              "moved_frames": int(moved.sum()), "tau_f_px": classes.threshold_px,
              "final_terms": motion.terms[-1] if motion.terms else {}}
     log.info("stage I: %s, %s", joint.type, ", ".join(f"{k} {v:.1f} s"
                                                      for k, v in timings.items()))
-    return Stage1Result(labels, votes.confidence, joint, motion, evidence, stats, timings)
+    offsets = motion.coupled if coupling is not None else None
+    return Stage1Result(labels, votes.confidence, joint, motion, evidence, stats, timings,
+                        offsets, first_poses)
 
 
 __all__ = ["ArticulationError", "Stage1Result", "lift_tracks", "reconstruct_object"]
