@@ -6,7 +6,9 @@ observations (cached in the scene's priors/), then Stage I, and the metrics of S
 the binding loss, without the tracking loss, without the rendering loss, and as the
 single-stage joint optimisation of object and human (scenes without a person skip it), in the
 same run.
-A scene where Stage I refuses (no motion, not one joint) counts as a wrong joint type.
+A scene where Stage I refuses (no motion, not one joint) counts as a wrong joint type. The
+first column, how far the part travels in the image under the gt motion (median over its
+pixels), says how much the video shows.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ VARIANTS = {
     "joint_optimisation": {"joint_optimisation": True},
 }
 
-_COLS = [("type_correct", "type ok", "{}"), ("rotation_error_deg", "rot deg", "{:.2f}"),
+_COLS = [("gt_motion_px", "gt mot px", "{:.1f}"), ("type_correct", "type ok", "{}"), ("rotation_error_deg", "rot deg", "{:.2f}"),
          ("rotation_error_max_deg", "rot max", "{:.2f}"),
          ("axis_direction_error_deg", "axis deg", "{:.2f}"),
          ("axis_position_error_cm", "pivot cm", "{:.2f}"), ("state_error_deg", "state deg", "{:.2f}"),
@@ -40,6 +42,27 @@ def gt_articulation(scene_dir: Path) -> tuple[dict, np.ndarray]:
     return gt, np.load(scene_dir / "gt" / "part_labels.npy", allow_pickle=False)
 
 
+def gt_image_motion_px(scene_dir: Path, scene) -> float:
+    """How far the moving part travels in the image: the median over the part's frame-0 pixels
+    (gt mask and depth) of their largest displacement over the clip under the gt motion."""
+    from arthoi.scene.video import read_depth_png, read_mask_png
+
+    gt = scene_dir / "gt"
+    poses = np.load(gt / "part_poses.npy", allow_pickle=False)
+    mask = read_mask_png(gt / "masks" / "part" / "00000.png") > 0
+    depth = read_depth_png(gt / "depth" / "00000.png")
+    ys, xs = np.nonzero(mask & (depth > 0))
+    if len(xs) == 0:
+        return float("nan")
+    step = max(len(xs) // 2000, 1)
+    px = np.stack([xs[::step], ys[::step]], 1).astype(np.float64)
+    cam = scene.camera
+    ray = np.linalg.solve(cam.K, np.concatenate([px, np.ones((len(px), 1))], 1).T).T
+    X = (ray * depth[ys[::step], xs[::step], None]) @ cam.T_wc[:3, :3].T + cam.T_wc[:3, 3]
+    uv = np.stack([cam.project(X @ P[:3, :3].T + P[:3, 3])[0] for P in poses])
+    return float(np.median(np.linalg.norm(uv - px[None], axis=-1).max(0)))
+
+
 def evaluate(scene_dir: Path, obs, config, scene=None) -> dict:
     """Stage I on one scene with ``config``; its metrics, time and peak memory."""
     from arthoi.bench.memory import peak_memory
@@ -49,13 +72,15 @@ def evaluate(scene_dir: Path, obs, config, scene=None) -> dict:
 
     scene = scene or load_scene(scene_dir)
     gt, gt_labels = gt_articulation(scene_dir)
+    motion_px = gt_image_motion_px(scene_dir, scene)
     t0 = time.perf_counter()
     with peak_memory() as mem:
         try:
             r = reconstruct_object(scene, obs, config)
         except ArticulationError as exc:
             return {"type": None, "gt_type": gt["type"], "type_correct": False,
-                    "error": str(exc), "time_s": time.perf_counter() - t0}
+                    "error": str(exc), "time_s": time.perf_counter() - t0,
+                    "gt_motion_px": motion_px}
     dt = time.perf_counter() - t0
     pred = {"type": r.joint.type, "axis": r.joint.axis, "pivot": r.joint.pivot,
             "states": r.joint.states, "part_poses": r.joint.poses}
@@ -65,7 +90,8 @@ def evaluate(scene_dir: Path, obs, config, scene=None) -> dict:
     if r.first_poses is not None:
         m["first_rotation_error_deg"] = articulation_metrics(
             {**pred, "part_poses": r.first_poses}, gt)["rotation_error_deg"]
-    m.update(time_s=dt, peak_mb=mem["peak_mb"], evidence=r.evidence, stats=r.stats)
+    m.update(time_s=dt, peak_mb=mem["peak_mb"], evidence=r.evidence, stats=r.stats,
+             gt_motion_px=motion_px)
     return m
 
 
@@ -85,7 +111,7 @@ def _table(name: str, rows: list[tuple[str, dict]]) -> list[str]:
         if not vals:
             continue
         if key == "type_correct":
-            lines.append(f"{label:12s} {sum(vals)} of {len(rows)}")
+            lines.append(f"{label:12s} {sum(bool(v) for v in vals)} of {len(rows)}")
             continue
         lines.append(f"{label:12s} mean {fmt.format(np.mean(vals)):>9s}  min "
                      f"{fmt.format(np.min(vals)):>9s}  max {fmt.format(np.max(vals)):>9s}")
@@ -95,7 +121,9 @@ def _table(name: str, rows: list[tuple[str, dict]]) -> list[str]:
 def summarise(rows: list[tuple[str, dict]]) -> dict:
     out = {"type_correct": int(sum(bool(m.get("type_correct")) for _, m in rows)),
            "scenes": len(rows)}
-    for key, _, _ in _COLS[1:]:
+    for key, _, _ in _COLS:
+        if key == "type_correct":
+            continue
         vals = [m[key] for _, m in rows if m.get(key) is not None]
         if vals:
             out[key] = {"mean": float(np.mean(vals)), "min": float(np.min(vals)),

@@ -224,7 +224,8 @@ def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
 
 def track_hypothesis_votes(means: np.ndarray, camera: Camera, depth0: np.ndarray,
                            points: np.ndarray, pixels: np.ndarray, visible: np.ndarray,
-                           poses: np.ndarray, config: Stage1Config = Stage1Config()
+                           poses: np.ndarray, dynamic: np.ndarray | None = None,
+                           config: Stage1Config = Stage1Config()
                            ) -> tuple[np.ndarray, np.ndarray]:
     """Flow evidence per Gaussian: which motion explains each frame-0 track.
 
@@ -263,12 +264,18 @@ def track_hypothesis_votes(means: np.ndarray, camera: Camera, depth0: np.ndarray
     ok = n >= 2
     is_part = ok & (mm <= config.track_vote_px) & (mm + config.track_vote_margin_px <= ms)
     is_static = ok & (ms <= config.track_vote_px) & (ms + config.track_vote_margin_px <= mm)
+    weights = [(is_part, part, config.track_vote_weight),
+               (is_static, static, config.track_vote_weight)]
+    if dynamic is not None:
+        undecided = ~(is_part | is_static)
+        weights += [(undecided & dynamic, part, 0.5 * config.track_vote_weight),
+                    (undecided & ~dynamic, static, 0.5 * config.track_vote_weight)]
     uv0, on0, _ = _depth_test(camera, means, depth0, config.visibility_tolerance_m)
     seen = np.nonzero(on0)[0]
     if len(seen) == 0:
         return part, static
     tree = cKDTree(uv0[seen])
-    for sel, out in ((is_part, part), (is_static, static)):
+    for sel, out, w in weights:
         for js in tree.query_ball_point(uv_s[sel], config.track_vote_radius_px):
-            out[seen[js]] += config.track_vote_weight
+            out[seen[js]] += w
     return part, static

@@ -271,7 +271,8 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
         frames = np.unique(frames)
         oid = classes.object_ids[obj_ok]
         flow = track_hypothesis_votes(g.means, cam, depth0, obj_x[obj_ok], tracks.xy[:, oid],
-                                      tracks.visible[:, oid], first_poses, c)
+                                      tracks.visible[:, oid], first_poses,
+                                      classes.dynamic[obj_ok], c)
         labels = labels_from(vote_labels(g.means, cam, pm, hm, depth0, config=c, extra=flow))
         # The moved frames' visibility depends on the labels: vote, re-render, vote again.
         for _ in range(c.vote_rounds):
