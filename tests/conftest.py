@@ -19,6 +19,19 @@ def small_scene(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def fridge_scene(tmp_path_factory):
+    """A small fridge scene (32 frames, 256 px) whose door swings through a wide arc in the
+    image: the Stage I end-to-end test. (The cabinet scene above shows its door nearly
+    edge-on, moving a few pixels: too little motion to reconstruct, see docs/bench_stage1.md.)"""
+    from arthoi.config import GenerateConfig
+    from arthoi.priors.procedural.generator import generate_scene
+
+    out = tmp_path_factory.mktemp("scenes") / "fridge"
+    return generate_scene("Open the fridge.", out, seed=0,
+                          config=GenerateConfig(frames=32, size=256, ik_iterations=120))
+
+
+@pytest.fixture(scope="session")
 def body():
     from arthoi.priors.procedural.generator import _body_model
 

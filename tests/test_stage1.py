@@ -141,24 +141,24 @@ def test_config_file_round_trip_and_errors(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def stage1_run(small_scene, tmp_path_factory):
-    """Stage I on a copy of the small scene with gt/ deleted."""
+def stage1_run(fridge_scene, tmp_path_factory):
+    """Stage I on a copy of the fridge scene with gt/ deleted."""
     from arthoi.run import run_scene
 
     root = tmp_path_factory.mktemp("s1")
     scene = root / "scene"
-    shutil.copytree(small_scene.root, scene)
+    shutil.copytree(fridge_scene.root, scene)
     shutil.rmtree(scene / "gt")
     run_scene(scene, root / "run", log=lambda *a: None)
     return root / "run"
 
 
-def test_stage1_on_generated_scene_without_gt(stage1_run, small_scene):
+def test_stage1_on_generated_scene_without_gt(stage1_run, fridge_scene):
     from arthoi.bench.stage1 import gt_articulation
     from arthoi.export.check import mujoco_pose_errors
 
     rec = json.loads((stage1_run / "articulation.json").read_text())
-    gt, gt_labels = gt_articulation(small_scene.root)
+    gt, gt_labels = gt_articulation(fridge_scene.root)
     pred = {k: np.asarray(rec[k]) if k != "type" else rec[k]
             for k in ("type", "axis", "pivot", "states", "part_poses")}
     m = articulation_metrics(pred, gt, np.load(stage1_run / "part_labels.npy"), gt_labels)

@@ -268,8 +268,7 @@ def track_hypothesis_votes(means: np.ndarray, camera: Camera, depth0: np.ndarray
                (is_static, static, config.track_vote_weight)]
     if dynamic is not None:
         undecided = ~(is_part | is_static)
-        weights += [(undecided & dynamic, part, 0.5 * config.track_vote_weight),
-                    (undecided & ~dynamic, static, 0.5 * config.track_vote_weight)]
+        weights.append((undecided & dynamic, part, 0.5 * config.track_vote_weight))
     uv0, on0, _ = _depth_test(camera, means, depth0, config.visibility_tolerance_m)
     seen = np.nonzero(on0)[0]
     if len(seen) == 0:
