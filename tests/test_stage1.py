@@ -148,9 +148,20 @@ def stage1_run(fridge_scene, tmp_path_factory):
     root = tmp_path_factory.mktemp("s1")
     scene = root / "scene"
     shutil.copytree(fridge_scene.root, scene)
+    run_scene(scene, root / "with_gt", log=lambda *a: None)
     shutil.rmtree(scene / "gt")
     run_scene(scene, root / "run", log=lambda *a: None)
     return root / "run"
+
+
+def test_stage1_runs_identically_without_gt(stage1_run):
+    a = json.loads((stage1_run / "articulation.json").read_text())
+    b = json.loads((stage1_run.parent / "with_gt" / "articulation.json").read_text())
+    assert a["type"] == b["type"]
+    for k in ("axis", "pivot", "states", "part_poses"):
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+    np.testing.assert_array_equal(np.load(stage1_run / "part_labels.npy"),
+                                  np.load(stage1_run.parent / "with_gt" / "part_labels.npy"))
 
 
 def test_stage1_on_generated_scene_without_gt(stage1_run, fridge_scene):
@@ -185,3 +196,89 @@ def test_static_video_is_refused(small_scene, tmp_path):
     obs.tracks.xy[:] = obs.tracks.xy[:1]
     with pytest.raises(ArticulationError, match="no motion of the object"):
         reconstruct_object(scene, obs)
+
+
+def _plane_gaussians(n=40, z=2.0, spacing=0.01):
+    """A square of flat Gaussians facing the camera (normal -z) at depth z."""
+    from arthoi.scene.gaussians import Gaussians
+
+    xs = (np.arange(n) - n / 2) * spacing
+    X, Y = np.meshgrid(xs, xs)
+    means = np.stack([X.ravel(), Y.ravel(), np.full(X.size, z)], 1)
+    quats = np.tile([1.0, 0, 0, 0], (len(means), 1))
+    scales = np.tile([0.6 * spacing, 0.6 * spacing, 5e-4], (len(means), 1))
+    return Gaussians.from_colors(means, quats, scales, np.full(len(means), 0.9),
+                                 np.full((len(means), 3), 0.5))
+
+
+def test_surface_depth_hits_the_plane_exactly():
+    from arthoi.scene.format import Camera
+    from arthoi.stage1.pipeline import surface_depth
+
+    g = _plane_gaussians()
+    cam = Camera(np.array([[300.0, 0, 64], [0, 300, 64], [0, 0, 1]]), np.eye(4), 128, 128)
+    px = np.array([[64.0, 64.0], [70.3, 58.1], [300.0, 300.0]])
+    z, hit = surface_depth(g, cam, px)
+    np.testing.assert_allclose(z[:2], 2.0, atol=1e-9)
+    assert np.isinf(z[2]) and hit[2] == -1 and (hit[:2] >= 0).all()
+
+
+def test_track_hypothesis_votes_pick_the_explaining_motion():
+    from arthoi.perception.object_view import render_object
+    from arthoi.scene.format import Camera
+    from arthoi.stage1.labels import track_hypothesis_votes
+
+    g = _plane_gaussians()
+    cam = Camera(np.array([[300.0, 0, 64], [0, 300, 64], [0, 0, 1]]), np.eye(4), 128, 128)
+    depth0 = render_object(g, cam, scale_factor=0.35).depth[0]
+    T = 6
+    poses = np.stack([prismatic_pose([1, 0, 0], 0.01 * t) for t in range(T)])  # 1.5 px/frame
+    pts = np.array([[-0.1, 0.0, 2.0], [0.1, 0.05, 2.0]])  # one moving, one static track
+    moved = np.stack([(pts[0] @ P[:3, :3].T + P[:3, 3]) for P in poses])
+    uv_m, _ = cam.project(moved)
+    uv_s, _ = cam.project(pts[1])
+    pixels = np.stack([uv_m, np.repeat(uv_s[None], T, 0)], 1)
+    part, static = track_hypothesis_votes(g.means, cam, depth0, pts, pixels,
+                                          np.ones((T, 2), bool), poses)
+    uv0, _ = cam.project(g.means)
+    near_m = np.linalg.norm(uv0 - cam.project(pts[0])[0], axis=1) < 2
+    near_s = np.linalg.norm(uv0 - uv_s, axis=1) < 2
+    assert part[near_m].min() > 0 and static[near_m].max() == 0
+    assert static[near_s].min() > 0 and part[near_s].max() == 0
+
+
+def test_components_label_hidden_gaussians_and_propagation():
+    import trimesh
+
+    from arthoi.stage1.labels import LabelVotes, group_by_components, propagate_labels
+
+    a = trimesh.creation.box([0.5, 0.02, 1.0])
+    b = trimesh.creation.box([0.5, 0.5, 1.0])
+    b.apply_translation([0, -0.3, 0])
+    mesh = trimesh.util.concatenate([a, b])
+    means = np.concatenate([a.sample(300, seed=1), b.sample(300, seed=2)])
+    part = np.r_[np.where(np.arange(300) < 100, 1.0, 0.0), np.zeros(300)]
+    static = np.r_[np.zeros(300), np.where(np.arange(300) < 100, 1.0, 0.0)]
+    votes = LabelVotes(part, static, part > static, (part + static) > 0)
+    labels = group_by_components(means, votes, mesh)
+    np.testing.assert_array_equal(labels, np.r_[np.ones(300, bool), np.zeros(300, bool)])
+    prop = propagate_labels(means, votes.labels, votes.observed, 5)
+    assert prop[:100].all() and not prop[300:400].any()
+
+
+def test_binding_keeps_only_quasi_static_pairs():
+    from arthoi.perception.object_view import render_object
+    from arthoi.scene.format import Camera
+    from arthoi.stage1.labels import binding_pairs
+
+    g = _plane_gaussians(n=40)
+    cam = Camera(np.array([[300.0, 0, 64], [0, 300, 64], [0, 0, 1]]), np.eye(4), 128, 128)
+    depth0 = render_object(g, cam, scale_factor=0.35).depth[0]
+    labels = g.means[:, 0] > 0  # right half moves, hinged on the line x = 0
+    poses = np.stack([revolute_pose([0, 1, 0], [0, 0, 2.0], a) for a in np.linspace(0, 1, 5)])
+    hinge_px, _ = cam.project(np.array([[0.005, y, 2.0] for y in (-0.1, 0, 0.1)]
+                                       + [[0.15, 0.0, 2.0]]))
+    pairs = binding_pairs(g.means, labels, cam, depth0, hinge_px, 3.0, poses)
+    assert len(pairs) and labels[pairs[:, 0]].all() and not labels[pairs[:, 1]].any()
+    # The far "hinge" pixel (15 cm from the axis) moves too much to bind.
+    assert g.means[pairs[:, 0], 0].max() < 0.02

@@ -48,6 +48,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     _print_quality(result.quality)
     print(f"  video: {result.root / 'video.mp4'}")
     print(f"  contact sheet: {result.root / 'contact_sheet.png'}")
+    from arthoi.run import run_scene
+
+    run_scene(result.root, out / "run", log=lambda m: print(f"  {m}"))
+    print(f"  articulation: {out / 'run' / 'articulation.json'}; simulator files: "
+          f"{out / 'run' / 'object.xml'}, {out / 'run' / 'object.urdf'}")
     return 0
 
 

@@ -67,11 +67,6 @@ def _depth_test(camera: Camera, x: np.ndarray, depth: np.ndarray, tol: float):
     return uv, on, front
 
 
-def _visible(camera: Camera, x: np.ndarray, depth: np.ndarray, tol: float):
-    uv, on, front = _depth_test(camera, x, depth, tol)
-    return uv, None, on
-
-
 def vote_labels(means: np.ndarray, camera: Camera, part_masks: np.ndarray,
                 human_masks: np.ndarray, depth0: np.ndarray, frames: np.ndarray | None = None,
                 poses: np.ndarray | None = None, depths: np.ndarray | None = None,
@@ -94,7 +89,7 @@ def vote_labels(means: np.ndarray, camera: Camera, part_masks: np.ndarray,
     part = np.zeros(N)
     static = np.zeros(N)
     tol = config.visibility_tolerance_m
-    uv0, _, vis0 = _visible(camera, means, depth0, tol)
+    uv0, vis0, _ = _depth_test(camera, means, depth0, tol)
     vis0 &= ~_lookup(human_masks[0], uv0, vis0, True)
     in0 = _lookup(part_masks[0], uv0, vis0, False)
     w0 = config.frame0_vote_weight * config.mask_vote_weight
@@ -157,7 +152,7 @@ def binding_pairs(means: np.ndarray, labels: np.ndarray, camera: Camera, depth0:
 
     if len(hinge_px) == 0 or labels.all() or not labels.any():
         return np.zeros((0, 2), np.int64)
-    uv, _, vis = _visible(camera, means, depth0, config.visibility_tolerance_m)
+    uv, vis, _ = _depth_test(camera, means, depth0, config.visibility_tolerance_m)
     cand = np.nonzero(labels & vis)[0]
     if len(cand) == 0:
         return np.zeros((0, 2), np.int64)

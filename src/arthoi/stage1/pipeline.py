@@ -28,7 +28,7 @@ from arthoi.stage1.joint import ArticulationError, Joint, choose_joint, refine_j
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
 from arthoi.stage1.motion import FrameMotion, prepare, refine_track_points, solve_frames
-from arthoi.stage1.segment import (TrackClasses, classify_tracks, moved_frames, part_masks,
+from arthoi.stage1.segment import (classify_tracks, moved_frames, part_masks,
                                    part_prompts, part_regions)
 
 log = logging.getLogger(__name__)
