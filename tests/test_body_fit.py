@@ -193,11 +193,12 @@ def test_mediapipe_keypoints_match_projected_ground_truth(small_scene, body):
 
     root = small_scene.path if hasattr(small_scene, "path") else small_scene.root
     scene = load_scene(root)
-    frames = read_video(scene.video)[:3]
+    n = 6  # early frames: the person stands clear of the object
+    frames = read_video(scene.video)[:n]
     kp = detect_keypoints(frames)
     assert kp.detected.all()
     _, gt_params = _gt(root)
-    uv_gt, _ = scene.camera.project(gt_landmarks(body, gt_params)[:3])
+    uv_gt, _ = scene.camera.project(gt_landmarks(body, gt_params)[:n])
     ok = kp.confidence[:, _BODY] > 0.8
     err = np.linalg.norm(kp.uv[:, _BODY] - uv_gt[:, _BODY], axis=-1)[ok]
     assert ok.sum() >= 20, ok.sum()
