@@ -220,34 +220,45 @@ def hinged_flap(t, H=96, W=128, pivot=(30.0, 30.0), length=60.0, half_width=12.0
     return mask, x0 + pivot[0], y0 + pivot[1]
 
 
-def test_segment_video_recovers_the_hinge_side_from_static_looking_prompts():
-    """Stage I's negatives include the part's points near the hinge (they move less than the
-    dynamic threshold). Where the image changed since frame 0 they are dropped, so the mask
-    covers the whole part, hinge side included."""
+def _flap_clip(seed: int, T: int = 6, step: float = np.deg2rad(5.0)):
+    """A textured bar turning about (30, 30) by ``step`` per frame over a textured background.
+
+    Returns frames [T, H, W, 3] uint8, true masks [T] of [H, W], the bar's grid points at each
+    frame [T] of [P, 2], the background grid points [Q, 2] and the bar's frame-0 points [P, 2].
+    """
     import cv2
 
-    rng = np.random.default_rng(6)
-    T, pivot, step = 6, np.array([30.0, 30.0]), np.deg2rad(5.0)
+    rng = np.random.default_rng(seed)
+    pivot = np.array([30.0, 30.0])
     bg = np.clip(textured(rng, (96, 128), (90, 120, 160)), 0, 255).astype(np.float32)
     bar_tex = np.clip(textured(rng, (96, 128), (200, 140, 60)), 0, 255).astype(np.float32)
-    mask0 = hinged_flap(0)[0]
-    bar_pts, bg_pts = grid_prompts(mask0, 4)
-    # Over the clip (25°), points within 16 px of the pivot move < 7 px: they are "static".
-    dynamic = np.linalg.norm(bar_pts - pivot, axis=1) * step * (T - 1) > 7.0
-    assert (~dynamic).sum() >= 10
-
-    frames, truths, pos, neg = [], [], [], []
+    bar_pts, bg_pts = grid_prompts(hinged_flap(0)[0], 4)
+    frames, truths, bars = [], [], []
     for t in range(T):
         mask, mx, my = hinged_flap(t)
         bar = cv2.remap(bar_tex, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LINEAR)
         frames.append(np.where(mask[..., None], bar, bg).astype(np.uint8))
         truths.append(mask)
         c, s = np.cos(step * t), np.sin(step * t)
-        bar_t = (bar_pts - pivot) @ np.array([[c, -s], [s, c]]).T + pivot
+        bars.append((bar_pts - pivot) @ np.array([[c, -s], [s, c]]).T + pivot)
+    return np.stack(frames), truths, bars, bg_pts, bar_pts
+
+
+def test_segment_video_recovers_the_hinge_side_from_static_looking_prompts():
+    """Stage I's negatives include the part's points near the hinge (they move less than the
+    dynamic threshold). Where the image changed since frame 0 they are dropped, so the mask
+    covers the whole part, hinge side included."""
+    T, pivot, step = 6, np.array([30.0, 30.0]), np.deg2rad(5.0)
+    frames, truths, bars, bg_pts, bar_pts = _flap_clip(6, T, step)
+    # Over the clip (25°), points within 16 px of the pivot move < 7 px: they are "static".
+    dynamic = np.linalg.norm(bar_pts - pivot, axis=1) * step * (T - 1) > 7.0
+    assert (~dynamic).sum() >= 10
+
+    pos, neg = [], []
+    for mask, bar_t in zip(truths, bars):
         visible_bg = bg_pts[~mask[bg_pts[:, 1].astype(int), bg_pts[:, 0].astype(int)]]
         pos.append(bar_t[dynamic])
         neg.append(np.concatenate([bar_t[~dynamic], visible_bg]))
-    frames = np.stack(frames)
 
     masks = segment_video(frames, pos, neg)
     naive = segment_video(frames, pos, neg, config=MaskConfig(negative_change_threshold=0))
@@ -259,21 +270,9 @@ def test_segment_tracks_leaves_slow_tracks_unprompted():
     """With whole tracks, the hinge-side tracks (slower than τ_f but moving) are no negatives
     on any frame, so the hinge side is part of the mask on every frame, frame 0 included
     (per-frame prompts recover it only once the bar has turned: IoU 0.75 at frame 0)."""
-    import cv2
-
-    rng = np.random.default_rng(12)
-    T, pivot, step = 6, np.array([30.0, 30.0]), np.deg2rad(5.0)
-    bg = np.clip(textured(rng, (96, 128), (90, 120, 160)), 0, 255).astype(np.float32)
-    bar_tex = np.clip(textured(rng, (96, 128), (200, 140, 60)), 0, 255).astype(np.float32)
-    bar_pts, bg_pts = grid_prompts(hinged_flap(0)[0], 4)
-    frames, truths, xy, vis = [], [], [], []
-    for t in range(T):
-        mask, mx, my = hinged_flap(t)
-        bar = cv2.remap(bar_tex, mx.astype(np.float32), my.astype(np.float32), cv2.INTER_LINEAR)
-        frames.append(np.where(mask[..., None], bar, bg).astype(np.uint8))
-        truths.append(mask)
-        c, s = np.cos(step * t), np.sin(step * t)
-        bar_t = (bar_pts - pivot) @ np.array([[c, -s], [s, c]]).T + pivot
+    frames, truths, bars, bg_pts, bar_pts = _flap_clip(12)
+    xy, vis = [], []
+    for mask, bar_t in zip(truths, bars):
         xy.append(np.concatenate([bar_t, bg_pts]))
         vis.append(np.concatenate([np.ones(len(bar_pts), bool),
                                    ~mask[bg_pts[:, 1].astype(int), bg_pts[:, 0].astype(int)]]))
@@ -281,10 +280,10 @@ def test_segment_tracks_leaves_slow_tracks_unprompted():
     dynamic = np.linalg.norm(xy[-1] - xy[0], axis=1) > 7.0
     assert (~dynamic[:len(bar_pts)]).sum() >= 10
 
-    masks = segment_tracks(np.stack(frames), xy, vis, dynamic)
+    masks = segment_tracks(frames, xy, vis, dynamic)
     assert min(iou(m, g) for m, g in zip(masks, truths)) > 0.9
     with pytest.raises(ShapeError, match="dynamic"):
-        segment_tracks(np.stack(frames), xy, vis, dynamic[:-1])
+        segment_tracks(frames, xy, vis, dynamic[:-1])
 
 
 def test_unchanged_points():

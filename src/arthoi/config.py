@@ -496,6 +496,19 @@ class Stage1Config:
     joint_optimisation: bool = False
     """Ablation: the single-stage baseline, object and human optimised together (see
     arthoi.stage1.joint_opt) instead of the object first. Needs a person in the video."""
+    w_coupling_body: float = 1.0
+    """Joint optimisation: weight of the body keeping its image (its joints' reprojection
+    against the initial motion's, noise scale track_sigma)."""
+    w_coupling_prior: float = 1.0
+    """Joint optimisation: weight of the body offset's prior..."""
+    coupling_prior_sigma_m: float = 0.1
+    """...of this scale (metres)."""
+    w_coupling_contact: float = 1.0
+    """Joint optimisation: weight of a hand seen on the part touching it..."""
+    coupling_contact_sigma_m: float = 0.02
+    """...noise scale (metres) of the hand centre's distance to the nearest moving Gaussian."""
+    coupling_contact_margin_px: int = 3
+    """A hand is seen on the part when its projection is within this of the part mask."""
     track_sigma: float = 0.003
     """Noise scale of a track's reprojection error, fraction of the image diagonal (~1 px)."""
     track_robust: float = 3.0
@@ -513,11 +526,6 @@ class Stage1Config:
     """Noise scale of its translation change between frames."""
     track_iterations: int = 25
     """L-BFGS steps per frame on the render-free terms (tracks, binding, smoothness)."""
-    bundle_iterations: int = 0
-    """L-BFGS steps of the bundle adjustment of the tracks' 3D points with the motion (0: the
-    points stay where frame 0's rendered depth puts them)."""
-    depth_prior_m: float = 0.03
-    """Prior scale (metres) of a track point's move along its ray in that adjustment."""
     later_tracks: bool = True
     """Also use tracks seeded after frame 0 that land on the moving part (lifted at their
     seed frame with the first motion): a part seen edge-on in frame 0 turns into view."""
@@ -560,11 +568,13 @@ class Stage1Config:
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage1.{name} must be in (0, 1), got {getattr(self, name)}")
         for name in ("visibility_tolerance_m", "track_sigma", "track_robust", "rgb_sigma",
+                     "coupling_prior_sigma_m", "coupling_contact_sigma_m",
                      "silhouette_sigma", "binding_sigma_m", "smooth_sigma_rad",
                      "smooth_sigma_m", "render_lr", "joint_lr", "prismatic_max_rotation_deg"):
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage1.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("w_rec", "w_binding", "w_tracks", "w_smooth"):
+        for name in ("w_rec", "w_binding", "w_tracks", "w_smooth", "w_coupling_body",
+                     "w_coupling_prior", "w_coupling_contact", "coupling_contact_margin_px"):
             if getattr(self, name) < 0:
                 raise ArthoiError(f"stage1.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("vote_frames", "label_neighbours", "max_binding_pairs", "render_max_side",

@@ -7,7 +7,6 @@ the config it used (``config.json``) and what each step took (``run.json``).
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -60,8 +59,3 @@ def run_scene(scene_dir: str | Path, out: str | Path, config: Config | None = No
         write_json(tmp / "run.json", summary)
     log(f"run written to {out}")
     return summary
-
-
-def read_articulation(run_dir: str | Path) -> dict:
-    """The run's articulation.json (with arrays as lists)."""
-    return json.loads((Path(run_dir) / "articulation.json").read_text())

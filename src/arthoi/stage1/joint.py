@@ -23,8 +23,8 @@ import torch
 from arthoi.config import Stage1Config
 from arthoi.errors import ArthoiError
 from arthoi.geometry import prismatic_pose, revolute_pose
-from arthoi.stage1.motion import (MotionData, binding_loss, render_loss, rotvec_to_matrix,
-                                  to_matrix, track_loss)
+from arthoi.stage1.motion import (MotionData, _lbfgs, binding_loss, render_loss,
+                                  rotvec_to_matrix, track_loss)
 
 
 class ArticulationError(ArthoiError):
@@ -196,8 +196,6 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
                                                 for t in moved_ids) / max(len(moved_ids), 1)
             return loss
 
-        from arthoi.stage1.motion import _lbfgs
-
         v = _lbfgs(track_objective, torch.cat([u.detach(), p.detach(), s_free.detach()]),
                    c.joint_track_iterations)
         with torch.no_grad():
@@ -252,4 +250,4 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
 
 
 __all__ = ["ArticulationError", "Joint", "choose_joint", "fit_prismatic", "fit_revolute",
-           "free_joint", "refine_joint", "to_matrix"]
+           "free_joint", "refine_joint"]

@@ -48,16 +48,10 @@ class HumanCoupling:
     joints_px: torch.Tensor  # [T, J, 2] their projections
     hands: torch.Tensor  # [T, 2, 3]
     contact: torch.Tensor  # [T, 2] bool: the hand's projection is on the part's mask
-    w_body: float = 1.0
-    w_contact: float = 1.0
-    w_prior: float = 1.0
-    contact_sigma_m: float = 0.02
-    prior_sigma_m: float = 0.1
     dim: int = 3
 
     @classmethod
-    def build(cls, data: MotionData, motion, part_masks: np.ndarray,
-              margin_px: int = 3) -> "HumanCoupling":
+    def build(cls, data: MotionData, motion, part_masks: np.ndarray) -> "HumanCoupling":
         """From the initial motion (``InitialMotion``) and the part masks [T, H, W] bool."""
         import cv2
 
@@ -68,7 +62,8 @@ class HumanCoupling:
             px = project(data, joints)
             hpx = project(data, hands).numpy()
         T, H, W = part_masks.shape
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1,) * 2)
+        r = data.config.coupling_contact_margin_px
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
         contact = np.zeros((T, 2), bool)
         for t in range(T):
             m = cv2.dilate(part_masks[t].astype(np.uint8), k) > 0
@@ -81,11 +76,12 @@ class HumanCoupling:
         sig = c.track_sigma * self.data.diag_px
         body = ((project(self.data, self.joints[t] + d) - self.joints_px[t]) / sig
                 ).pow(2).sum(-1).mean()
-        terms = {"body": self.w_body * body,
-                 "body_prior": self.w_prior * (d / self.prior_sigma_m).pow(2).sum()}
+        terms = {"body": c.w_coupling_body * body,
+                 "body_prior": c.w_coupling_prior * (d / c.coupling_prior_sigma_m).pow(2).sum()}
         if bool(self.contact[t].any()):
             part = self.data.moving["means"] @ R.T + tr
             h = self.hands[t][self.contact[t]] + d
             dist = torch.cdist(h, part).min(1).values
-            terms["contact"] = self.w_contact * (dist / self.contact_sigma_m).pow(2).mean()
+            terms["contact"] = c.w_coupling_contact * (
+                dist / c.coupling_contact_sigma_m).pow(2).mean()
         return terms

@@ -150,12 +150,10 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
     midx = -np.ones(len(labels), np.int64)
     midx[labels] = np.arange(labels.sum())
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
-    pr = np.stack([midx[pairs[:, 0]], sidx[pairs[:, 1]]], 1) if len(pairs) else pairs
-    pr = pr[(pr >= 0).all(1)] if len(pr) else pr
-    rest = (np.linalg.norm(g.means[pairs[:, 0]] - g.means[pairs[:, 1]], axis=1)
-            if len(pairs) else np.zeros(0))
-    rest = rest[(np.stack([midx[pairs[:, 0]], sidx[pairs[:, 1]]], 1) >= 0).all(1)] \
-        if len(pairs) else rest
+    pr = np.stack([midx[pairs[:, 0]], sidx[pairs[:, 1]]], 1)
+    keep = (pr >= 0).all(1)  # both ends on the right side of the labels
+    pr = pr[keep]
+    rest = np.linalg.norm(g.means[pairs[keep, 0]] - g.means[pairs[keep, 1]], axis=1)
     if centre is None:
         centre = g.means[labels].mean(0) if labels.any() else g.means.mean(0)
     f = lambda a, dt=torch.float32: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
@@ -285,45 +283,6 @@ def _lbfgs(loss_fn, x: torch.Tensor, iterations: int) -> torch.Tensor:
 
     opt.step(closure)
     return x.detach()
-
-
-def refine_track_points(data: MotionData, motion: "FrameMotion", origin: np.ndarray,
-                        rays: np.ndarray, iterations: int) -> tuple[np.ndarray, "FrameMotion"]:
-    """Bundle adjustment of the dynamic tracks' 3D points with the per-frame motion.
-
-    A point lifted with the rendered depth is off along its ray where the surface is seen at
-    a grazing angle (the expected depth of overlapping Gaussians leans toward the camera).
-    Each point may slide along its frame-0 ray (x_k = origin + z_k ray_k, camera-z scaled
-    rays) while the poses xi(t) of every frame are re-fitted to all the tracks at once; a
-    prior of ``depth_prior_m`` on the change of z_k fixes the single-view depth/scale gauge.
-
-    Returns the refined points [M, 3] and motion.
-    """
-    c = data.config
-    T = data.num_frames
-    o = torch.as_tensor(origin, dtype=torch.float32)
-    r = torch.as_tensor(rays, dtype=torch.float32)
-    x0 = data.track_x.clone()
-    z0 = ((x0 - o) * r).sum(-1) / (r * r).sum(-1)
-    xi0 = torch.as_tensor(motion.xi, dtype=torch.float32)
-    M = len(z0)
-
-    def loss_fn(p):
-        dz, xi = p[:M], p[M:].view(T - 1, 6)
-        data.track_x = o + (z0 + dz)[:, None] * r
-        xi_all = torch.cat([torch.zeros(1, 6), xi])
-        R, tr = pose_matrices(xi_all, data.centre)
-        loss = sum(track_loss(data, t, R[t], tr[t]) for t in range(1, T)) / (T - 1)
-        loss = loss + c.w_smooth * smooth_loss(data, xi_all[1:], xi_all[:-1]) / c.w_tracks
-        return loss + (dz / c.depth_prior_m).pow(2).mean()
-
-    p0 = torch.cat([torch.zeros(M), xi0[1:].reshape(-1)])
-    p = _lbfgs(loss_fn, p0, iterations)
-    data.track_x = (o + (z0 + p[:M])[:, None] * r).detach()
-    xi = torch.cat([torch.zeros(1, 6), p[M:].view(T - 1, 6)])
-    R, tr = pose_matrices(xi, data.centre)
-    return data.track_x.double().numpy(), FrameMotion(xi.double().numpy(), to_matrix(R, tr),
-                                                      motion.terms)
 
 
 @dataclass

@@ -27,7 +27,7 @@ from arthoi.scene.format import Scene
 from arthoi.stage1.joint import ArticulationError, Joint, choose_joint, refine_joint
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
-from arthoi.stage1.motion import FrameMotion, prepare, refine_track_points, solve_frames
+from arthoi.stage1.motion import FrameMotion, prepare, solve_frames
 from arthoi.stage1.segment import (classify_tracks, moved_frames, part_masks,
                                    part_prompts, part_regions)
 
@@ -115,12 +115,11 @@ def surface_depth(g, camera, px: np.ndarray, min_opacity: float = 0.3, reach: fl
     return out, hit_id
 
 
-def _backproject(camera, px: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World points [M, 3] at camera depths z [M] of pixels px [M, 2], and the rays [M, 3]
-    (world directions scaled to unit camera depth)."""
+def _backproject(camera, px: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """World points [M, 3] at camera depths z [M] of pixels px [M, 2]."""
     ray = np.linalg.solve(camera.K, np.concatenate([px, np.ones((len(px), 1))], 1).T).T
     Twc = camera.T_wc
-    return (ray * z[:, None]) @ Twc[:3, :3].T + Twc[:3, 3], ray @ Twc[:3, :3].T
+    return (ray * z[:, None]) @ Twc[:3, :3].T + Twc[:3, 3]
 
 
 def later_part_tracks(tracks, g, camera, labels: np.ndarray, poses: np.ndarray,
@@ -149,7 +148,7 @@ def later_part_tracks(tracks, g, camera, labels: np.ndarray, poses: np.ndarray,
         on[on] &= labels[hit[on]]
         if not on.any():
             continue
-        X, _ = _backproject(camera, tracks.xy[s, sel[on]].astype(np.float64), z[on])
+        X = _backproject(camera, tracks.xy[s, sel[on]].astype(np.float64), z[on])
         Pinv = invert_se3(poses[s])
         x0 = X @ Pinv[:3, :3].T + Pinv[:3, 3]
         moved = np.einsum("tij,nj->tni", poses[:, :3, :3], x0) + poses[:, None, :3, 3]
@@ -166,17 +165,16 @@ def later_part_tracks(tracks, g, camera, labels: np.ndarray, poses: np.ndarray,
 
 
 def lift_tracks(ids: np.ndarray, tracks, g, camera,
-                alpha0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World points [M, 3] of the frame-0 tracks ``ids`` on the Gaussians' surface, the [M]
-    bool of those with a surface inside the silhouette, and their rays [M, 3] (world
-    directions scaled to unit camera depth, from the camera centre)."""
+                alpha0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points [M, 3] of the frame-0 tracks ``ids`` on the Gaussians' surface, and the
+    [M] bool of those with a surface inside the silhouette."""
     px = tracks.xy[0, ids].astype(np.float64)
     H, W = alpha0.shape
     c = np.clip(np.round(px).astype(int), 0, [W - 1, H - 1])
     z, _ = surface_depth(g, camera, px)
     ok = np.isfinite(z) & (alpha0[c[:, 1], c[:, 0]] > 0.9)
-    X, rays = _backproject(camera, px, np.where(ok, z, 1.0))
-    return X, ok, rays
+    X = _backproject(camera, px, np.where(ok, z, 1.0))
+    return X, ok
 
 
 def _load_mesh(scene: Scene):
@@ -230,10 +228,10 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
     regions = part_regions(obs.object_mask, pos, max(4, int(round(0.03 * max(H, W)))))
     lap("part_masks")
 
-    obj_x, obj_ok, obj_rays = lift_tracks(classes.object_ids, tracks, g, cam, obs.object_alpha)
+    obj_x, obj_ok = lift_tracks(classes.object_ids, tracks, g, cam, obs.object_alpha)
     ok = obj_ok[classes.dynamic]
     dyn = classes.dynamic_ids[ok]
-    track_x, rays = obj_x[classes.dynamic][ok], obj_rays[classes.dynamic][ok]
+    track_x = obj_x[classes.dynamic][ok]
     track_px, track_vis = tracks.xy[:, dyn], tracks.visible[:, dyn]
     mesh = _load_mesh(scene)
 
@@ -251,8 +249,6 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
     data = prepare(g, labels, cam, obs.frames, pm, hm, regions, track_x, track_px, track_vis,
                    no_pairs, c, centre=track_x.mean(0) if len(track_x) else None)
     first = solve_frames(data, with_render=False) if c.use_tracking else None
-    if first is not None and c.bundle_iterations:
-        track_x, first = refine_track_points(data, first, cam.center, rays, c.bundle_iterations)
     first_poses = None
     if first is not None:
         first_poses = first.poses
