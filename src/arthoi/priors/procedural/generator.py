@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 
 from arthoi.config import GenerateConfig
 from arthoi.errors import GenerationError
@@ -106,35 +107,70 @@ def _room(obj: ProceduralObject, rng: np.random.Generator):
     return room, mats, side
 
 
-def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, person_xy: np.ndarray,
-            side_wall: float, rng: np.random.Generator):
+def _project(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points X [..., 3] -> pixels [..., 2] and camera depth [...]."""
+    xc = X @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = xc[..., 2]
+    return (xc @ K.T)[..., :2] / np.maximum(z, 1e-6)[..., None], z
+
+
+def _view_score(K: np.ndarray, T_cw: np.ndarray, part: np.ndarray, human: np.ndarray,
+                size: int, cell: int = 6) -> float:
+    """How well a camera shows the interaction: the median image travel (px) of the moving
+    part's points from the first sampled frame, times the share of them the person leaves
+    visible (not behind the person's sampled vertices, splatted to ``cell``-px cells). part [S, M, 3] and human [S, H, 3] world points at S sampled frames."""
+    uv, z = _project(K, T_cw, part)
+    travel = float(np.median(np.linalg.norm(uv - uv[:1], axis=-1).max(0)))
+    huv, hz = _project(K, T_cw, human)
+    n = size // cell + 1
+    visible = []
+    for s in range(len(part)):
+        zbuf = np.full((n, n), np.inf)
+        ij = np.clip((huv[s] // cell).astype(int), 0, n - 1)
+        np.minimum.at(zbuf, (ij[:, 1], ij[:, 0]), hz[s])
+        pj = np.clip((uv[s] // cell).astype(int), 0, n - 1)
+        visible.append(float((z[s] < zbuf[pj[:, 1], pj[:, 0]]).mean()))
+    # +1 px: with no motion at all, the view that shows most of the part still wins.
+    return (travel + 1.0) * float(np.mean(visible))
+
+
+def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.ndarray,
+            human_frames: np.ndarray, side_wall: float, rng: np.random.Generator,
+            candidates: int = 8):
     """Place a static camera like a person filming: eye height, a few metres away, aimed at
-    the interaction; back off until object and person fit the frame with a margin."""
+    the interaction, backed off until object and person fit the frame with a margin. Of a few
+    random viewpoints in front of the object, the one that shows the part's motion best is
+    kept (``_view_score``): someone filming a door opening does not stand edge-on to it or
+    behind the person. part_pts [S, M, 3] / human_frames [S, H, 3]: sampled frames."""
     fov = np.deg2rad(rng.uniform(52, 62))
     f = size / 2 / np.tan(fov / 2)
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
     pts = np.concatenate([obj_pts, human_pts])
     centre = 0.5 * (pts.min(0) + pts.max(0))
     target = np.array([centre[0], centre[1], float(np.clip(centre[2], 0.7, 1.1))])
-    # Film from the side opposite the person's offset (a door's hinge side), so the person is
-    # seen from the front-side and does not hide the handle; a centred person from either side.
-    offset = person_xy[0] - 0.5 * (obj_pts[:, 0].min() + obj_pts[:, 0].max())
-    sign = -np.sign(offset) if abs(offset) > 0.15 else rng.choice([-1.0, 1.0])
-    az = sign * np.deg2rad(rng.uniform(50, 75))
-    height = rng.uniform(1.25, 1.7)
-    dist = rng.uniform(2.6, 3.2)
     margin = 0.05 * size
-    for _ in range(30):
-        eye = target + np.array([np.sin(az) * dist, np.cos(az) * dist, 0.0])
-        eye[2] = height
-        eye[0] = np.clip(eye[0], -side_wall + 0.3, side_wall - 0.3)
-        T_cw = look_at_T_cw(eye, target)
-        xc = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
-        uv = (xc @ K.T)[:, :2] / xc[:, 2:3]
-        if (xc[:, 2] > 0.3).all() and (uv > margin).all() and (uv < size - margin).all():
-            return K, T_cw
-        dist *= 1.08
-    raise GenerationError("could not place a camera that sees the whole interaction")
+    best = None
+    for _ in range(candidates):
+        az = np.deg2rad(rng.uniform(-70, 70))
+        height = rng.uniform(1.25, 1.7)
+        dist = rng.uniform(2.6, 3.2)
+        for _ in range(30):
+            eye = target + np.array([np.sin(az) * dist, np.cos(az) * dist, 0.0])
+            eye[2] = height
+            eye[0] = np.clip(eye[0], -side_wall + 0.3, side_wall - 0.3)
+            T_cw = look_at_T_cw(eye, target)
+            uv, z = _project(K, T_cw, pts)
+            if (z > 0.3).all() and (uv > margin).all() and (uv < size - margin).all():
+                score = _view_score(K, T_cw, part_pts, human_frames, size)
+                log.debug("camera azimuth %.0f deg, %.1f m: view score %.2f",
+                         np.rad2deg(az), dist, score)
+                if best is None or score > best[0]:
+                    best = (score, T_cw)
+                break
+            dist *= 1.08
+    if best is None:
+        raise GenerationError("could not place a camera that sees the whole interaction")
+    return K, best[1]
 
 
 def _lights(rng: np.random.Generator) -> tuple[list[Light], float]:
@@ -274,14 +310,15 @@ def generate_scene(prompt: str, out: Path, category: str | None = None, seed: in
     room, room_mats, side_wall = _room(obj, rng)
     materials = {**obj.materials, **room_mats}
     obj_pts = np.concatenate([primitive_mesh(p).vertices for p in obj.primitives + obj.support])
-    moving_pts = [primitive_mesh(p).vertices for p in obj.moving]
-    extra = []
-    for s in tl.states[:: max(T // 6, 1)]:
-        P = obj.part_pose(s)
-        extra += [m @ P[:3, :3].T + P[:3, 3] for m in moving_pts]
-    obj_pts = np.concatenate([obj_pts] + extra)
+    part_mesh = merge_meshes([primitive_mesh(p) for p in obj.moving])
+    moving_pts = trimesh.Trimesh(part_mesh.vertices, part_mesh.faces, process=False).sample(
+        400, seed=0)
+    sampled = np.unique(np.linspace(0, T - 1, 12).round().astype(int))
+    poses = [obj.part_pose(tl.states[t]) for t in sampled]
+    part_pts = np.stack([moving_pts @ P[:3, :3].T + P[:3, 3] for P in poses])
+    obj_pts = np.concatenate([obj_pts, part_pts.reshape(-1, 3)])
     human_pts = vertices[:, :: 7].reshape(-1, 3)
-    K, T_cw = _camera(cfg.size, obj_pts, human_pts, result.params.transl[0, :2].numpy(),
+    K, T_cw = _camera(cfg.size, obj_pts, human_pts, part_pts, vertices[sampled, :: 7],
                       side_wall, rng)
     lights, ambient = _lights(rng)
 
