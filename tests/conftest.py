@@ -36,3 +36,20 @@ def body():
     from arthoi.priors.procedural.generator import _body_model
 
     return _body_model("anny")
+
+
+@pytest.fixture(scope="session")
+def fridge_run(fridge_scene, tmp_path_factory):
+    """``arthoi run`` (both stages) on a copy of the fridge scene with gt/ deleted; the same
+    run with gt/ present sits beside it in ``with_gt``."""
+    import shutil
+
+    from arthoi.run import run_scene
+
+    root = tmp_path_factory.mktemp("runs")
+    scene = root / "scene"
+    shutil.copytree(fridge_scene.root, scene)
+    run_scene(scene, root / "with_gt", log=lambda *a: None)
+    shutil.rmtree(scene / "gt")
+    run_scene(scene, root / "run", log=lambda *a: None)
+    return root / "run"

@@ -4,7 +4,6 @@ MuJoCo, config files, and the whole stage on the small generated scene (gt/ dele
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -140,47 +139,33 @@ def test_config_file_round_trip_and_errors(tmp_path):
         load_config(str(p))
 
 
-@pytest.fixture(scope="module")
-def stage1_run(fridge_scene, tmp_path_factory):
-    """Stage I on a copy of the fridge scene with gt/ deleted."""
-    from arthoi.run import run_scene
-
-    root = tmp_path_factory.mktemp("s1")
-    scene = root / "scene"
-    shutil.copytree(fridge_scene.root, scene)
-    run_scene(scene, root / "with_gt", log=lambda *a: None)
-    shutil.rmtree(scene / "gt")
-    run_scene(scene, root / "run", log=lambda *a: None)
-    return root / "run"
-
-
-def test_stage1_runs_identically_without_gt(stage1_run):
-    a = json.loads((stage1_run / "articulation.json").read_text())
-    b = json.loads((stage1_run.parent / "with_gt" / "articulation.json").read_text())
+def test_fridge_runs_identically_without_gt(fridge_run):
+    a = json.loads((fridge_run / "articulation.json").read_text())
+    b = json.loads((fridge_run.parent / "with_gt" / "articulation.json").read_text())
     assert a["type"] == b["type"]
     for k in ("axis", "pivot", "states", "part_poses"):
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
-    np.testing.assert_array_equal(np.load(stage1_run / "part_labels.npy"),
-                                  np.load(stage1_run.parent / "with_gt" / "part_labels.npy"))
+    np.testing.assert_array_equal(np.load(fridge_run / "part_labels.npy"),
+                                  np.load(fridge_run.parent / "with_gt" / "part_labels.npy"))
 
 
-def test_stage1_on_generated_scene_without_gt(stage1_run, fridge_scene):
+def test_stage1_on_generated_scene_without_gt(fridge_run, fridge_scene):
     from arthoi.bench.stage1 import gt_articulation
     from arthoi.export.check import mujoco_pose_errors
 
-    rec = json.loads((stage1_run / "articulation.json").read_text())
+    rec = json.loads((fridge_run / "articulation.json").read_text())
     gt, gt_labels = gt_articulation(fridge_scene.root)
     pred = {k: np.asarray(rec[k]) if k != "type" else rec[k]
             for k in ("type", "axis", "pivot", "states", "part_poses")}
-    m = articulation_metrics(pred, gt, np.load(stage1_run / "part_labels.npy"), gt_labels)
+    m = articulation_metrics(pred, gt, np.load(fridge_run / "part_labels.npy"), gt_labels)
     assert m["type_correct"]
     assert m["axis_direction_error_deg"] < 10.0
     assert m["rotation_error_deg"] < 15.0
     assert m["part_iou"] > 0.4
     for f in ("object.xml", "object.urdf"):
-        dt, dr = mujoco_pose_errors(stage1_run / f, pred["states"], pred["part_poses"])
+        dt, dr = mujoco_pose_errors(fridge_run / f, pred["states"], pred["part_poses"])
         assert dt < 1e-3 and dr < 0.1
-    cfg = json.loads((stage1_run / "config.json").read_text())
+    cfg = json.loads((fridge_run / "config.json").read_text())
     assert cfg["stage1"]["tau_f"] == Stage1Config().tau_f
 
 

@@ -51,8 +51,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from arthoi.run import run_scene
 
     run_scene(result.root, out / "run", log=lambda m: print(f"  {m}"))
-    print(f"  articulation: {out / 'run' / 'articulation.json'}; simulator files: "
-          f"{out / 'run' / 'object.xml'}, {out / 'run' / 'object.urdf'}")
+    run = out / "run"
+    print(f"  articulation: {run / 'articulation.json'}; simulator files: "
+          f"{run / 'object.xml'}, {run / 'object.urdf'}")
+    print(f"  human motion: {run / 'human.npz'}; animated scene: {run / 'scene.glb'}; videos: "
+          f"{run / 'overlay.mp4'}, {run / 'orbit.mp4'}")
     return 0
 
 
@@ -79,6 +82,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from arthoi.bench.stage1 import run_stage1_bench
 
         return run_stage1_bench(args.suite, ablations=args.ablations, json_path=args.json,
+                                scenes_dir=args.scenes)
+    if args.what == "stage2":
+        from arthoi.bench.stage2 import run_stage2_bench
+
+        return run_stage2_bench(args.suite, ablations=args.ablations, json_path=args.json,
                                 scenes_dir=args.scenes)
     if args.what == "perception":
         from arthoi.bench.perception import run_perception_bench
@@ -120,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
-    b.add_argument("what", choices=["generate", "raster", "perception", "stage1"])
+    b.add_argument("what", choices=["generate", "raster", "perception", "stage1", "stage2"])
     b.add_argument("--json", help="also write the results to this JSON file")
     b.add_argument("--frames", type=int, default=48)
     b.add_argument("--size", type=int, default=256)
@@ -130,9 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--suite", default="smoke",
                    help="perception: scene suite (smoke: one seed per category; standard: two)")
     b.add_argument("--ablations", action="store_true",
-                   help="stage1: also run without binding, tracking, rendering losses and as the "
+                   help="stage1: also run without binding, tracking, rendering losses; stage2: "
+                        "without contact, collision, foot-sliding losses; both: the "
                         "single-stage joint optimisation")
-    b.add_argument("--scenes", help="perception, stage1: folder of the suite's generated scenes "
+    b.add_argument("--scenes", help="perception, stage1, stage2: folder of the suite's generated scenes "
                                     "(default bench-scenes/SUITE; made once, then reused)")
     b.set_defaults(func=_cmd_bench)
     return p

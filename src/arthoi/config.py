@@ -588,6 +588,114 @@ class Stage1Config:
 
 
 @dataclass
+class Stage2Config:
+    """Stage II, human motion on the fixed object (SPEC §3.3). Defaults are SPEC's."""
+
+    # Ablation switches.
+    use_contact: bool = True
+    """Hand-to-target contact loss L_k (off: the "without contact" ablation)."""
+    use_collision: bool = True
+    """Body-object collision loss L_c (off: "without collision")."""
+    use_foot_sliding: bool = True
+    """Foot-sliding loss L_fs (off: "without foot sliding")."""
+    grasp: bool = True
+    """Close the fingers of a hand in contact around the part (the body model's finger joints)."""
+
+    # Contact frames and targets (SPEC §3.3.1-2).
+    state_moving_fraction: float = 0.01
+    """A frame is an interaction candidate when the joint state changes by more than this
+    fraction of its range from the previous or to the next frame."""
+    hand_radius_scale: float = 1.4
+    """The hand's image region: a disk around its keypoints (wrist, pinky, index, thumb) of
+    this many times their spread, within the human mask."""
+    hand_min_radius_px: float = 5.0
+    """Smallest radius of that disk (pixels)."""
+    part_dilate_px: int = 3
+    """The rendered moving-part mask is grown by this much before it meets the hand region."""
+    min_contact_pixels: int = 6
+    """Fewest hand-on-part pixels for a hand to be in contact in a frame."""
+    max_contact_gap_m: float = 0.4
+    """A contact whose lifted target lies farther than this from the initial hand is refused
+    (a hand seen over the part but well in front of it)."""
+    min_contact_run: int = 3
+    """Contact intervals shorter than this many frames are dropped; gaps up to it are filled."""
+    max_lift_pixels: int = 48
+    """Contact pixels lifted onto the object per hand and frame (a spread subset)."""
+    target_offset_m: float = 0.015
+    """Targets sit this far off the part's surface toward the camera: the nearest hand vertex
+    is drawn there, so the hand rests on the part rather than sinking into it."""
+
+    # The optimisation (SPEC §3.3.3).
+    iterations: int = 150
+    """Adam steps over the whole clip."""
+    learning_rate: float = 0.01
+    """Adam step (radians / metres), cosine-decayed to a tenth."""
+    w_keypoints: float = 100.0
+    """2D keypoint reprojection (robust, as the initial fit; its mean Geman-McClure value is
+    ~0.03 at the initial fit, so this weight puts it on a par with the other terms)."""
+    w_silhouette: float = 0.05
+    """Body vertices projecting outside the human mask (or the object that may hide the
+    body): mean squared distance to the mask, in units of ``silhouette_sigma_px``."""
+    silhouette_sigma_px: float = 8.0
+    """Scale of that distance."""
+    w_prior: float = 2.0
+    """L_p: pose, root rotation and position near the initial motion."""
+    prior_sigma_rad: float = 0.15
+    """Scale of the pose prior (per-joint stiffness from the fitting rig)."""
+    prior_sigma_m: float = 0.08
+    """Scale of the root-position prior."""
+    w_contact: float = 20.0
+    """L_k: the nearest hand vertex to its target (squared, in units of ``contact_sigma_m``)."""
+    contact_sigma_m: float = 0.02
+    """Scale of the contact loss."""
+    w_collision: float = 20.0
+    """L_c: sum of max(0, delta - sdf) over body vertices, per frame (metres)."""
+    collision_margin_m: float = 0.005
+    """delta: body vertices keep this far outside the object."""
+    sdf_spacing_m: float = 0.01
+    """Grid spacing of the object's precomputed signed distance."""
+    w_foot_sliding: float = 100.0
+    """L_fs: horizontal sole velocity while the sole is on the floor (squared metres)."""
+    foot_contact_height_m: float = 0.05
+    """Soles below this height (and slow) are on the floor."""
+    w_floor: float = 100.0
+    """Body below the floor (squared metres)."""
+    w_smooth: float = 50.0
+    """L_s: joint acceleration (squared metres per frame squared)."""
+    w_limits: float = 1.0
+    """Elbow/knee hinge limits, as the initial fit."""
+    collision_vertices: int = 3000
+    """Body vertices the collision loss samples (plus every hand vertex)."""
+    silhouette_vertices: int = 600
+    """Body vertices the silhouette loss samples."""
+    grasp_max_deg: float = 80.0
+    """Largest finger curl of a grasp; the fingers close until they touch."""
+    num_threads: int = 1
+    """torch CPU threads during Stage II (small tensors: one thread is fastest); 0 leaves
+    torch's setting."""
+
+    def validate(self) -> None:
+        for name in ("state_moving_fraction",):
+            if not 0 < getattr(self, name) < 1:
+                raise ArthoiError(f"stage2.{name} must be in (0, 1), got {getattr(self, name)}")
+        for name in ("hand_radius_scale", "hand_min_radius_px", "max_contact_gap_m",
+                     "learning_rate", "silhouette_sigma_px", "prior_sigma_rad", "prior_sigma_m",
+                     "contact_sigma_m", "sdf_spacing_m", "foot_contact_height_m",
+                     "grasp_max_deg"):
+            if not getattr(self, name) > 0:
+                raise ArthoiError(f"stage2.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("w_keypoints", "w_silhouette", "w_prior", "w_contact", "w_collision",
+                     "w_foot_sliding", "w_floor", "w_smooth", "w_limits", "collision_margin_m",
+                     "target_offset_m", "part_dilate_px", "iterations", "num_threads"):
+            if getattr(self, name) < 0:
+                raise ArthoiError(f"stage2.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("min_contact_pixels", "min_contact_run", "max_lift_pixels",
+                     "collision_vertices", "silhouette_vertices"):
+            if getattr(self, name) < 1:
+                raise ArthoiError(f"stage2.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
 class Config:
     """The whole run configuration."""
 
@@ -596,6 +704,7 @@ class Config:
     masks: MaskConfig = field(default_factory=MaskConfig)
     body_fit: BodyFitConfig = field(default_factory=BodyFitConfig)
     stage1: Stage1Config = field(default_factory=Stage1Config)
+    stage2: Stage2Config = field(default_factory=Stage2Config)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -28,7 +28,7 @@ import torch
 from arthoi.body.base import BodyModel, BodyParams
 from arthoi.config import BodyFitConfig
 from arthoi.perception.keypoints import LANDMARK_NAMES, Keypoints, detect_keypoints, landmark_map
-from arthoi.scene.format import Camera, load_scene
+from arthoi.scene.format import load_scene
 
 EXTRA_JOINTS = ("head", "neck01", "root")
 

@@ -7,7 +7,6 @@ MediaPipe Pose detection rate on the rendered video, and the ground-truth qualit
 from __future__ import annotations
 
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path

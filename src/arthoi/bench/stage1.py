@@ -66,12 +66,11 @@ def gt_image_motion_px(scene_dir: Path, scene) -> float:
 def evaluate(scene_dir: Path, obs, config, scene=None) -> dict:
     """Stage I on one scene with ``config``; its metrics, time and peak memory."""
     from arthoi.bench.memory import peak_memory
-    from arthoi.metrics.articulation import articulation_metrics
     from arthoi.scene.format import load_scene
     from arthoi.stage1.pipeline import ArticulationError, reconstruct_object
 
     scene = scene or load_scene(scene_dir)
-    gt, gt_labels = gt_articulation(scene_dir)
+    gt, _ = gt_articulation(scene_dir)
     motion_px = gt_image_motion_px(scene_dir, scene)
     t0 = time.perf_counter()
     with peak_memory() as mem:
@@ -82,6 +81,18 @@ def evaluate(scene_dir: Path, obs, config, scene=None) -> dict:
                     "error": str(exc), "time_s": time.perf_counter() - t0,
                     "gt_motion_px": motion_px}
     dt = time.perf_counter() - t0
+    m = result_metrics(r, scene_dir)
+    m.update(time_s=dt, peak_mb=mem["peak_mb"], evidence=r.evidence, stats=r.stats,
+             gt_motion_px=motion_px)
+    return m
+
+
+def result_metrics(r, scene_dir: Path) -> dict:
+    """SPEC §4 object metrics of a Stage-I result against the scene's gt (also those of the
+    per-frame motion before the joint fit and of the first, label-free motion)."""
+    from arthoi.metrics.articulation import articulation_metrics
+
+    gt, gt_labels = gt_articulation(scene_dir)
     pred = {"type": r.joint.type, "axis": r.joint.axis, "pivot": r.joint.pivot,
             "states": r.joint.states, "part_poses": r.joint.poses}
     m = articulation_metrics(pred, gt, r.labels, gt_labels)
@@ -90,23 +101,23 @@ def evaluate(scene_dir: Path, obs, config, scene=None) -> dict:
     if r.first_poses is not None:
         m["first_rotation_error_deg"] = articulation_metrics(
             {**pred, "part_poses": r.first_poses}, gt)["rotation_error_deg"]
-    m.update(time_s=dt, peak_mb=mem["peak_mb"], evidence=r.evidence, stats=r.stats,
-             gt_motion_px=motion_px)
     return m
 
 
-def _table(name: str, rows: list[tuple[str, dict]]) -> list[str]:
-    head = f"{'scene':18s}" + "".join(f"{c[1]:>10s}" for c in _COLS)
+def _table(name: str, rows: list[tuple[str, dict]], cols=None) -> list[str]:
+    """Per-scene rows of ``cols`` (key, label, format), then mean / min / max of each."""
+    cols = cols or _COLS
+    head = f"{'scene':18s}" + "".join(f"{c[1]:>10s}" for c in cols)
     lines = [f"== {name}", head, "-" * len(head)]
     for scene, m in rows:
         cells = []
-        for key, _, fmt in _COLS:
+        for key, _, fmt in cols:
             v = m.get(key)
             cells.append(f"{'-' if v is None else fmt.format(v):>10s}")
         lines.append(f"{scene:18s}" + "".join(cells) + (f"  ({m['error'][:60]})"
                                                         if m.get("error") else ""))
     lines.append("-" * len(head))
-    for key, label, fmt in _COLS:
+    for key, label, fmt in cols:
         vals = [m[key] for _, m in rows if m.get(key) is not None]
         if not vals:
             continue
@@ -118,10 +129,10 @@ def _table(name: str, rows: list[tuple[str, dict]]) -> list[str]:
     return lines
 
 
-def summarise(rows: list[tuple[str, dict]]) -> dict:
+def summarise(rows: list[tuple[str, dict]], cols=None) -> dict:
     out = {"type_correct": int(sum(bool(m.get("type_correct")) for _, m in rows)),
            "scenes": len(rows)}
-    for key, _, _ in _COLS:
+    for key, _, _ in cols or _COLS:
         if key == "type_correct":
             continue
         vals = [m[key] for _, m in rows if m.get(key) is not None]

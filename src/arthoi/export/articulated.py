@@ -45,6 +45,14 @@ def split_mesh(mesh, means: np.ndarray, labels: np.ndarray):
     return cat(static), cat(moving)
 
 
+def object_parts(mesh, means: np.ndarray, labels: np.ndarray, joint_type: str):
+    """(static, moving) trimesh parts for a joint: the labelled split, or for a free rigid
+    body no static part and the whole mesh moving."""
+    if joint_type == "free":
+        return None, mesh
+    return split_mesh(mesh, means, np.asarray(labels, bool))
+
+
 def articulation_record(joint, labels: np.ndarray, camera, evidence: dict,
                         label_confidence: np.ndarray | None = None, extra: dict | None = None
                         ) -> dict:
@@ -151,9 +159,10 @@ def mjcf_text(joint, meshes: dict[str, str], name: str = "object") -> str:
 
 
 def write_articulated(out: str | Path, joint, labels: np.ndarray, means: np.ndarray, mesh,
-                      camera, evidence: dict, label_confidence=None, extra=None) -> None:
+                      camera, evidence: dict, label_confidence=None, extra=None):
     """Write articulation.json, part_labels.npy, meshes/*.obj, object.urdf and object.xml
-    into the folder ``out`` (each file atomically)."""
+    into the folder ``out`` (each file atomically). Returns the (static, moving) meshes (None
+    without a mesh)."""
     from arthoi.io import write_npy
 
     out = Path(out)
@@ -161,12 +170,12 @@ def write_articulated(out: str | Path, joint, labels: np.ndarray, means: np.ndar
                articulation_record(joint, labels, camera, evidence, label_confidence, extra))
     write_npy(out / "part_labels.npy", np.asarray(labels, bool))
     meshes = {}
+    static = moving = None
     if mesh is not None:
-        static, moving = split_mesh(mesh, means, np.asarray(labels, bool))
-        if joint.type == "free":
-            static, moving = None, mesh
+        static, moving = object_parts(mesh, means, labels, joint.type)
         meshes = write_meshes(out, static, moving)
     for fname, text in (("object.urdf", urdf_text(joint, meshes)),
                         ("object.xml", mjcf_text(joint, meshes))):
         with atomic_path(out / fname) as tmp:
             tmp.write_text(text)
+    return static, moving

@@ -40,6 +40,7 @@ from arthoi.config import BodyFitConfig
 from arthoi.errors import ArthoiError, SceneError
 from arthoi.perception.keypoints import (LANDMARK_NAMES, LIMB_BONES, Keypoints, LandmarkMap,
                                          landmark_map)
+from arthoi.runtime import torch_threads
 
 MOTION_FORMAT = "arthoi.initial_motion/1"
 _L = {n: i for i, n in enumerate(LANDMARK_NAMES)}
@@ -494,15 +495,8 @@ def fit_initial_motion(keypoints: Keypoints, camera, body: BodyModel,
     """
     cfg = config or BodyFitConfig()
     cfg.validate()
-    threads = torch.get_num_threads()
-    if cfg.num_threads > 0:
-        # Small batched tensors: one thread avoids the synchronisation cost (and, on a shared
-        # CPU, oversubscription) that makes the multi-threaded kernels several times slower.
-        torch.set_num_threads(cfg.num_threads)
-    try:
+    with torch_threads(cfg.num_threads):
         return _fit(keypoints, camera, body, floor, cfg)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfig
@@ -543,12 +537,9 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
     timings["placement"] = time.perf_counter() - t0
 
     f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
-    uv = f32(uv_np)
-    w2d = f32(conf_np) ** cfg.confidence_power * f32(_landmark_weights(cfg))[None]
-    w2d = torch.where(torch.isfinite(uv).all(-1), w2d, torch.zeros_like(w2d))
+    uv, w2d = keypoint_weights(uv_np, conf_np, cfg)
     legs = torch.zeros(len(LANDMARK_NAMES))
     legs[_LEGS] = 1.0
-    uv = torch.nan_to_num(uv)
     Kt, R_cw, t_cw = f32(K), f32(T_cw[:3, :3]), f32(T_cw[:3, 3])
     n_t = f32(normal)
     sigma = cfg.robust_sigma * float(camera.height)
@@ -590,13 +581,10 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
     def loss_terms(shape: torch.Tensor, stage: int) -> dict[str, torch.Tensor]:
         X, soles = landmarks(shape)
         Y = X @ R_cw.T + t_cw
-        z = Y[..., 2:].clamp_min(0.05)
-        proj = (Y @ Kt.T)[..., :2] / z
-        r2 = ((proj - uv) ** 2).sum(-1) / sigma ** 2
         # Stage 0 places the upright body by its legs: a bent torso must come from the spine
         # and hips in stage 1, not from tilting the whole body.
         w = w2d * legs if stage == 0 else w2d
-        terms = {"kp2d": (w * _geman_mcclure(r2)).sum() / w.sum().clamp_min(1e-6)}
+        terms = {"kp2d": reprojection_loss(Y, uv, w, Kt, sigma)}
         d = Y[:, bi[:, 1]] - Y[:, bi[:, 0]]
         d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
         terms["bones"] = cfg.w_bones * (w_bone * ((d - mp_dir) ** 2).sum(-1)).sum() / (
@@ -610,12 +598,8 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
             lowest = (torch.softmax(-hs / cfg.floor_softmin, -1) * hs).sum(-1)
             terms["contact"] = cfg.w_floor_contact * (lowest ** 2).mean()
         if T > 1 and cfg.w_foot_skate > 0:
-            # Feet on the floor do not slide (the gate is detached: no escape upwards).
-            hs = (soles @ n_t - offset).detach()
-            gate = torch.exp(-(hs[1:] + hs[:-1]).clamp_min(0) / (2 * cfg.foot_contact_height))
-            v = soles[1:] - soles[:-1]
-            v = v - (v @ n_t)[..., None] * n_t
-            terms["skate"] = cfg.w_foot_skate * (gate * (v ** 2).sum(-1)).mean()
+            terms["skate"] = cfg.w_foot_skate * skate_penalty(soles, n_t, offset,
+                                                              cfg.foot_contact_height)
         if T > 2:
             acc = X[2:] - 2 * X[1:-1] + X[:-2]
             vel = X[1:] - X[:-1]
@@ -626,14 +610,7 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
         else:
             dq = q - rig.relaxed
             terms["pose"] = cfg.w_pose * ((dq ** 2).sum(-1) * rig.prior_weight).mean()
-            lim = 0.0
-            for slot, axis, amin, amax in rig.hinges:
-                r = q[:, slot]
-                ang = r @ axis
-                off = r - ang[:, None] * axis
-                lim = (lim + (off ** 2).sum(-1) + torch.relu(amin - ang) ** 2
-                       + torch.relu(ang - amax) ** 2)
-            terms["limits"] = cfg.w_limits * lim.mean()
+            terms["limits"] = cfg.w_limits * hinge_penalty(q, rig)
             if is_phenotype:
                 terms["shape"] = cfg.w_shape * (((shape - 0.5) / cfg.shape_sigma) ** 2).mean()
             else:
@@ -696,6 +673,49 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
                          joint_names=list(body.joint_names), keypoints2d_error_px=e,
                          interpolated=interpolated, model=body.name, source="mediapipe",
                          timings=timings)
+
+
+def keypoint_weights(uv_np: np.ndarray, conf_np: np.ndarray, cfg: BodyFitConfig
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Keypoint targets [T, 33, 2] (NaN -> 0) and their weights [T, 33]: confidence ** power
+    times the landmark group's weight, 0 where the keypoint is missing."""
+    uv = torch.as_tensor(uv_np, dtype=torch.float32)
+    w2d = (torch.as_tensor(conf_np, dtype=torch.float32) ** cfg.confidence_power
+           * torch.as_tensor(_landmark_weights(cfg), dtype=torch.float32)[None])
+    w2d = torch.where(torch.isfinite(uv).all(-1), w2d, torch.zeros_like(w2d))
+    return torch.nan_to_num(uv), w2d
+
+
+def reprojection_loss(Y: torch.Tensor, uv: torch.Tensor, w: torch.Tensor, K: torch.Tensor,
+                      sigma: float) -> torch.Tensor:
+    """Weighted mean Geman-McClure reprojection error of camera-frame points Y [T, L, 3]
+    against pixels uv [T, L, 2] (weights w [T, L]; ``sigma`` pixels)."""
+    proj = (Y @ K.T)[..., :2] / Y[..., 2:].clamp_min(0.05)
+    r2 = ((proj - uv) ** 2).sum(-1) / sigma ** 2
+    return (w * _geman_mcclure(r2)).sum() / w.sum().clamp_min(1e-6)
+
+
+def skate_penalty(soles: torch.Tensor, normal: torch.Tensor, offset: float, height: float
+                  ) -> torch.Tensor:
+    """Mean squared horizontal velocity of sole points [T, S, 3] between frames, gated by
+    exp(-h / height) of their height above the floor (detached: no escape upwards)."""
+    hs = (soles @ normal - offset).detach()
+    gate = torch.exp(-(hs[1:] + hs[:-1]).clamp_min(0) / (2 * height))
+    v = soles[1:] - soles[:-1]
+    v = v - (v @ normal)[..., None] * normal
+    return (gate * (v ** 2).sum(-1)).mean()
+
+
+def hinge_penalty(q: torch.Tensor, rig: FitRig) -> torch.Tensor:
+    """Mean over frames of the elbow/knee hinge violations of free-joint rotations q [T, K, 3]:
+    rotation off the hinge axis, over- and back-bending (squared radians)."""
+    lim = 0.0
+    for slot, axis, amin, amax in rig.hinges:
+        r = q[:, slot]
+        ang = r @ axis
+        off = r - ang[:, None] * axis
+        lim = lim + (off ** 2).sum(-1) + torch.relu(amin - ang) ** 2 + torch.relu(ang - amax) ** 2
+    return lim.mean()
 
 
 def _landmark_weights(cfg: BodyFitConfig) -> np.ndarray:

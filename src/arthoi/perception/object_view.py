@@ -24,11 +24,14 @@ class ObjectView:
         alpha: [T, H, W] float32 accumulated opacity.
         depth: [T, H, W] float32 expected camera-frame depth (metres) where alpha > 0.5, else inf.
         rgb: [T, H, W, 3] float32 colour over black.
+        part: [T, H, W] float32 share of each pixel's colour that comes from the moving part
+            (None when rendered without part labels).
     """
 
     alpha: np.ndarray
     depth: np.ndarray
     rgb: np.ndarray
+    part: np.ndarray | None = None
 
     def mask(self, threshold: float = 0.5) -> np.ndarray:
         """[T, H, W] bool silhouette."""
@@ -72,7 +75,8 @@ def render_object(g: Gaussians, camera: Camera, part_labels: np.ndarray | None =
     labels = (np.zeros(len(g), bool) if part_labels is None
               else np.asarray(part_labels, bool))
     sel = torch.as_tensor(labels)
-    alphas, depths, rgbs = [], [], []
+    alphas, depths, rgbs, parts = [], [], [], []
+    part_feature = sel.float()[:, None] if sel.any() else None
     for P in poses:
         args = dict(base)
         if sel.any():
@@ -84,13 +88,16 @@ def render_object(g: Gaussians, camera: Camera, part_labels: np.ndarray | None =
             quats = base["quats"].clone()
             quats[sel] = rotate_quats(quats[sel], R)
             args["quats"] = quats
-        out = rasterize_gaussians(**args, **cam)
+        out = rasterize_gaussians(**args, **cam, features=part_feature)
         a = out.alpha.numpy()
         alphas.append(a)
+        if part_feature is not None:
+            parts.append(out.features[..., 0].numpy() / np.maximum(a, 1e-6))
         depths.append(np.where(a > 0.5, out.depth.numpy() / np.maximum(a, 1e-6), np.inf))
         rgbs.append(out.rgb.numpy())
     return ObjectView(np.stack(alphas).astype(np.float32), np.stack(depths).astype(np.float32),
-                      np.stack(rgbs).astype(np.float32))
+                      np.stack(rgbs).astype(np.float32),
+                      np.stack(parts).astype(np.float32) if parts else None)
 
 
 def rotate_quats(quats: torch.Tensor, R: torch.Tensor) -> torch.Tensor:

@@ -140,8 +140,9 @@ def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.
     """Place a static camera like a person filming: eye height, a few metres away, aimed at
     the interaction, backed off until object and person fit the frame with a margin. Of a few
     random viewpoints in front of the object, the one that shows the part's motion best is
-    kept (``_view_score``): someone filming a door opening does not stand edge-on to it or
-    behind the person. part_pts [S, M, 3] / human_frames [S, H, 3]: sampled frames."""
+    kept (``_view_score``): someone filming a door opening does not stand edge-on to it, and
+    films from the front-side (35-75 degrees off the object's front), not from behind the
+    person's back. part_pts [S, M, 3] / human_frames [S, H, 3]: sampled frames."""
     fov = np.deg2rad(rng.uniform(52, 62))
     f = size / 2 / np.tan(fov / 2)
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
@@ -151,7 +152,8 @@ def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.
     margin = 0.05 * size
     best = None
     for _ in range(candidates):
-        az = np.deg2rad(rng.uniform(-70, 70))
+        # From the front-side: straight on, the person stands between camera and handle.
+        az = np.deg2rad(rng.choice([-1.0, 1.0]) * rng.uniform(35, 75))
         height = rng.uniform(1.25, 1.7)
         dist = rng.uniform(2.6, 3.2)
         for _ in range(30):

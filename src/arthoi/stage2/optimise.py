@@ -1,0 +1,338 @@
+"""Whole-clip refinement of the body on the fixed object (SPEC §3.3.3), and the grasp.
+
+Variables: per frame the root rotation and position and the rotations of the fitting rig's
+free joints (``perception.body_fit.fit_rig``); the shape stays the initial motion's. Loss:
+
+    L = w_k2d L_2d + w_sil L_sil + w_p L_p + w_k L_k + w_c L_c + w_fs L_fs + w_floor L_floor
+        + w_s L_s + w_lim L_lim
+
+- L_2d: robust 2D keypoint reprojection (as the initial fit);
+- L_sil: sampled body vertices projecting outside the human mask pay their distance to it
+  (the object's silhouette counts as mask: it may hide the body);
+- L_p: pose, root rotation and root position near the initial motion;
+- L_k: for each active hand, the nearest of its vertices to the target (soft minimum);
+- L_c: sum over collision vertices of max(0, delta - sdf_obj(v, t)), per frame;
+- L_fs: horizontal sole velocity while the sole is on the floor;
+- L_s: joint acceleration; L_lim: elbow/knee hinge limits.
+
+Frames: world (z up), pixels OpenCV.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from arthoi.body.base import BodyModel, BodyParams
+from arthoi.perception.body_fit import (
+    fill_missing,
+    fit_rig,
+    hinge_penalty,
+    keypoint_weights,
+    reprojection_loss,
+    reject_false_detections,
+    skate_penalty,
+)
+from arthoi.perception.keypoints import landmark_map
+from arthoi.runtime import torch_threads
+from arthoi.stage2.contacts import HANDS, ContactTargets
+from arthoi.stage2.sdf import ObjectSDF
+
+
+@dataclass
+class HumanMotion:
+    """The refined body (T frames, world frame).
+
+    Attributes:
+        params: body parameters (shape as the initial motion's).
+        joints: [T, J, 3]; vertices: [T, V, 3].
+        joint_names: [J].
+        contacts: [T, 2] bool, hand (left, right) in contact.
+        grasp: [T, 2] finger curl (radians) applied to each hand.
+        losses: final loss terms; timings: seconds per step.
+    """
+
+    params: BodyParams
+    joints: np.ndarray
+    vertices: np.ndarray
+    joint_names: list[str]
+    contacts: np.ndarray
+    grasp: np.ndarray
+    losses: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+
+def _bilinear(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Sample img [T, H, W] at pixels uv [T, M, 2] (OpenCV centres) -> [T, M]; clamped."""
+    T, H, W = img.shape
+    g = torch.stack([2 * uv[..., 0] / (W - 1) - 1, 2 * uv[..., 1] / (H - 1) - 1], -1)
+    out = torch.nn.functional.grid_sample(img[:, None], g[:, None].clamp(-1, 1),
+                                          mode="bilinear", align_corners=True)
+    return out[:, 0, 0]
+
+
+def _outside_distance(masks: np.ndarray) -> np.ndarray:
+    """[T, H, W] float32 distance (pixels) from each pixel to the nearest mask pixel."""
+    import cv2
+
+    out = np.zeros(masks.shape, np.float32)
+    for t, m in enumerate(masks):
+        if m.any():
+            out[t] = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 5)
+    return out
+
+
+def refine_human(body: BodyModel, motion, keypoints, human_masks: np.ndarray,
+                 occluders: np.ndarray, camera, floor: tuple[np.ndarray, float],
+                 sdf: ObjectSDF | None, poses: np.ndarray, contacts: ContactTargets,
+                 config, body_fit_config) -> HumanMotion:
+    """Refine the initial motion (``InitialMotion``) on the object.
+
+    Args:
+        human_masks: [T, H, W] bool; occluders: [T, H, W] bool object silhouette per frame.
+        floor: (normal [3], offset) plane n.x = offset.
+        sdf: the object's signed distance (None: no collision term).
+        poses: [T, 4, 4] the part's motion; contacts: from ``find_contacts``.
+        config: ``Stage2Config``; body_fit_config: ``BodyFitConfig`` (keypoint weights).
+    """
+    with torch_threads(config.num_threads):
+        return _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
+                       poses, contacts, config, body_fit_config)
+
+
+def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf, poses,
+            contacts, config, body_fit_config) -> HumanMotion:
+    t0 = time.perf_counter()
+    T = motion.num_frames
+    rig = fit_rig(body)
+    lmap = landmark_map(body)
+    p0 = motion.params
+    f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+    rng = np.random.default_rng(0)
+
+    # Vertex sets, skinned in one call: landmarks, soles, collision, silhouette, hands.
+    hand_ids = [body.hand_vertex_ids(s) for s in HANDS]
+    nv = body.num_vertices
+    col = np.unique(np.concatenate([rng.choice(nv, min(config.collision_vertices, nv), False),
+                                    *hand_ids]))
+    sil = rng.choice(nv, min(config.silhouette_vertices, nv), False)
+    groups = [lmap.vertex_ids.numpy(), rig.sole_ids.numpy(), col, sil, *hand_ids]
+    offs = np.cumsum([0] + [len(g) for g in groups])
+    sl = [slice(int(a), int(b)) for a, b in zip(offs[:-1], offs[1:])]
+    vids = torch.as_tensor(np.concatenate(groups), dtype=torch.long)
+
+    # Targets and weights.
+    trusted = reject_false_detections(keypoints, body_fit_config.outlier_neighbours,
+                                      body_fit_config.outlier_shift,
+                                      body_fit_config.outlier_scale)
+    uv_np, conf_np, _, _ = fill_missing(keypoints, body_fit_config.min_landmark_confidence,
+                                        body_fit_config.interpolated_confidence, trusted)
+    uv, w2d = keypoint_weights(uv_np, conf_np, body_fit_config)
+    sigma = body_fit_config.robust_sigma * float(camera.height)
+    Kt, R_cw, t_cw = f32(camera.K), f32(camera.T_cw[:3, :3]), f32(camera.T_cw[:3, 3])
+    dist_out = f32(_outside_distance(human_masks | occluders))
+    has_mask = f32(human_masks.reshape(T, -1).any(1))
+    normal = f32(floor[0] / np.linalg.norm(floor[0]))
+    offset = float(floor[1])
+    P = f32(poses)
+    active = torch.as_tensor(contacts.active)
+    targets = f32(np.nan_to_num(contacts.targets))
+    use_contact = config.use_contact and bool(active.any())
+    use_collision = config.use_collision and sdf is not None
+
+    go0, tr0 = p0.global_orient.detach().float(), p0.transl.detach().float()
+    q0 = p0.body_pose.detach().float()[:, rig.free_index]
+    go, tr, q = (x.clone().requires_grad_(True) for x in (go0, tr0, q0))
+    base_pose = p0.body_pose.detach().float()
+    shape = p0.shape.detach().float()
+
+    def params() -> BodyParams:
+        return BodyParams(go, tr, base_pose.index_copy(1, rig.free_index, q), shape)
+
+    def terms() -> dict[str, torch.Tensor]:
+        out = body.forward(params(), vertex_ids=vids)
+        V = out.vertices
+        X = lmap.apply(out.joints, V[:, sl[0]], out.joint_frames)
+        Y = X @ R_cw.T + t_cw
+        L = {"keypoints": config.w_keypoints * reprojection_loss(Y, uv, w2d, Kt, sigma)}
+        if config.w_silhouette > 0:
+            Ys = V[:, sl[3]] @ R_cw.T + t_cw
+            px = (Ys @ Kt.T)[..., :2] / Ys[..., 2:].clamp_min(0.05)
+            d2 = (_bilinear(dist_out, px) / config.silhouette_sigma_px) ** 2
+            L["silhouette"] = config.w_silhouette * ((d2 / (1 + d2)).mean(1) * has_mask).mean()
+        dq = ((q - q0) ** 2).sum(-1) * rig.prior_weight
+        L["prior"] = config.w_prior * (
+            dq.mean() / config.prior_sigma_rad ** 2
+            + ((go - go0) ** 2).sum(-1).mean() / config.prior_sigma_rad ** 2
+            + ((tr - tr0) ** 2).sum(-1).mean() / config.prior_sigma_m ** 2)
+        if use_contact:
+            loss = 0.0
+            for k in range(2):
+                if not active[:, k].any():
+                    continue
+                H = V[active[:, k]][:, sl[4 + k]]  # [Tk, Vh, 3]
+                d = (H - targets[active[:, k], k][:, None]).norm(dim=-1)
+                dmin = -0.005 * torch.logsumexp(-d / 0.005, dim=1)  # soft nearest vertex
+                loss = loss + ((dmin.clamp_min(0) / config.contact_sigma_m) ** 2).sum()
+            L["contact"] = config.w_contact * loss / active.sum()
+        if use_collision:
+            d = sdf(V[:, sl[2]], P)
+            L["collision"] = config.w_collision * torch.relu(
+                config.collision_margin_m - d).sum(1).mean()
+        soles = V[:, sl[1]]
+        if config.use_foot_sliding and T > 1:
+            L["foot_sliding"] = config.w_foot_sliding * skate_penalty(
+                soles, normal, offset, config.foot_contact_height_m / 3)
+        h = torch.cat([soles, V[:, sl[2]]], 1) @ normal - offset
+        L["floor"] = config.w_floor * torch.relu(-h).pow(2).sum(-1).mean()
+        if T > 2:
+            J = out.joints
+            L["smooth"] = config.w_smooth * ((J[2:] - 2 * J[1:-1] + J[:-2]) ** 2).sum(-1).mean()
+        L["limits"] = config.w_limits * hinge_penalty(q, rig)
+        return L
+
+    opt = torch.optim.Adam([go, tr, q], lr=config.learning_rate)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(config.iterations, 1),
+                                                       eta_min=config.learning_rate * 0.1)
+    last: dict[str, float] = {}
+    first: dict[str, float] = {}
+    for it in range(config.iterations):
+        opt.zero_grad()
+        L = terms()
+        loss = sum(L.values())
+        loss.backward()
+        opt.step()
+        sched.step()
+        last = {k: float(v.detach()) for k, v in L.items()}
+        if it == 0:
+            first = dict(last)
+    timings = {"optimise": time.perf_counter() - t0}
+    if not all(torch.isfinite(x).all() for x in (go, tr, q)):
+        from arthoi.errors import ArthoiError
+
+        raise ArthoiError("stage II diverged (non-finite body parameters)")
+
+    t1 = time.perf_counter()
+    p = params().detach()
+    curl = np.zeros((T, 2))
+    if config.grasp and sdf is not None and contacts.active.any():
+        p, curl = close_fingers(body, p, sdf, poses, contacts.active, config)
+    timings["grasp"] = time.perf_counter() - t1
+    with torch.no_grad():
+        out = body.forward(p)
+    return HumanMotion(params=p, joints=out.joints.numpy().astype(np.float32),
+                       vertices=out.vertices.numpy().astype(np.float32),
+                       joint_names=list(body.joint_names), contacts=contacts.active.copy(),
+                       grasp=curl,
+                       losses={**{f"initial_{k}": v for k, v in first.items()}, **last},
+                       timings=timings)
+
+
+# --- the grasp ------------------------------------------------------------------------------
+
+def finger_chains(body: BodyModel, side: str) -> list[list[str]]:
+    """The finger joint chains of one hand (root to tip), thumb first."""
+    names = body.joint_names
+    if body.name == "anny":
+        s = "L" if side == "left" else "R"
+        chains = [[n for n in (f"finger{f}-{k}.{s}" for k in (1, 2, 3)) if n in names]
+                  for f in range(1, 6)]
+    else:  # SMPL-X
+        chains = [[n for n in (f"{side}_{f}{k}" for k in (1, 2, 3)) if n in names]
+                  for f in ("thumb", "index", "middle", "ring", "pinky")]
+    return [c for c in chains if c]
+
+
+def _curl_axes(body: BodyModel, params: BodyParams, side: str) -> dict[str, np.ndarray]:
+    """Per finger joint, the rotation axis (in the joint's parameter frame) that closes the
+    finger toward the palm: across the knuckles, signed so the fingertip moves palm-wards.
+
+    Assumes the backend rotates a child in axes its rest pose carries (Anny's local-ref
+    convention), measured on the model's rest pose."""
+    rest = body.zero_params(1)
+    rest.shape = params.shape
+    with torch.no_grad():
+        out = body.forward(rest)
+    J = out.joints[0].double().numpy()
+    idx = body.joint_index
+    chains = finger_chains(body, side)
+    bases = [J[idx(c[0])] for c in chains[1:]]
+    across = bases[0] - bases[-1]  # index knuckle to little-finger knuckle
+    across /= np.linalg.norm(across)
+    wrist_names = [n for n in body.joint_names if n in (f"wrist.{'L' if side == 'left' else 'R'}",
+                                                       f"{side}_wrist")]
+    wrist = J[idx(wrist_names[0])]
+    along = np.mean(bases, 0) - wrist
+    along /= np.linalg.norm(along)
+    axes = {}
+    for f, chain in enumerate(chains):
+        for name in chain:
+            axes[name] = across * (0.5 if f == 0 else 1.0)  # the thumb closes less
+    # Which sign closes the hand: the palm faces sgn * along x across (left +1, right -1,
+    # as the generator's rig measures it); a small curl must move the middle fingertip there.
+    palm_side = np.cross(along, across) * (1.0 if side == "left" else -1.0)
+    test = body.zero_params(1)
+    test.shape = params.shape
+    mid = chains[2]
+    for name in mid:
+        test.body_pose[0, idx(name) - 1] = torch.as_tensor(across * 0.5, dtype=torch.float32)
+    with torch.no_grad():
+        moved = body.forward(test).joints[0].double().numpy()
+    tip = idx(mid[-1])
+    if (moved[tip] - J[tip]) @ palm_side < 0:
+        axes = {k: -v for k, v in axes.items()}
+    return axes
+
+
+def close_fingers(body: BodyModel, params: BodyParams, sdf: ObjectSDF, poses: np.ndarray,
+                  active: np.ndarray, config) -> tuple[BodyParams, np.ndarray]:
+    """Curl each contacting hand's fingers, frame by frame, as far as they go (up to
+    ``grasp_max_deg``) before a finger vertex would pass ``collision_margin_m`` into the
+    object (or deeper than the open hand already was); the curl then ramps in and out over
+    two frames. Returns the new parameters and the
+    curl [T, 2] (radians)."""
+    T = params.num_frames
+    levels = np.deg2rad(np.linspace(0.0, config.grasp_max_deg, 9))
+    curl = np.zeros((T, 2))
+    pose = params.body_pose.clone()
+    P = torch.as_tensor(poses, dtype=torch.float32)
+    for k, side in enumerate(HANDS):
+        if not active[:, k].any():
+            continue
+        axes = _curl_axes(body, params, side)
+        slots = torch.tensor([body.joint_index(n) - 1 for n in axes])
+        A = torch.as_tensor(np.stack(list(axes.values())), dtype=torch.float32)  # [F, 3]
+        fingers = np.concatenate([body._vertices_of_joints(c) for c in finger_chains(body, side)])
+        vid = torch.as_tensor(fingers, dtype=torch.long)
+        frames = np.nonzero(active[:, k])[0]
+        for t in frames:
+            best = 0.0
+            with torch.no_grad():  # a finger already inside (the body's own error) may stay
+                rest = sdf(body.forward(BodyParams(
+                    params.global_orient[t:t + 1], params.transl[t:t + 1], pose[t:t + 1],
+                    params.shape), vertex_ids=vid).vertices, P[t:t + 1])
+            floor = min(float(rest.min()), 0.0) - config.collision_margin_m
+            for a in levels[1:]:
+                trial = BodyParams(params.global_orient[t:t + 1], params.transl[t:t + 1],
+                                   pose[t:t + 1].clone(), params.shape)
+                trial.body_pose[0, slots] = pose[t, slots] + a * A
+                with torch.no_grad():
+                    v = body.forward(trial, vertex_ids=vid).vertices
+                    d = sdf(v, P[t:t + 1])
+                if float(d.min()) < floor:
+                    break
+                best = a
+            curl[t, k] = best
+        # Ramp in and out so the hand closes and opens over a few frames.
+        c = curl[:, k].copy()
+        for t in np.nonzero(~active[:, k])[0]:  # a holding hand keeps its own, checked curl
+            near = [curl[s, k] * (1 - abs(s - t) / 3) for s in range(max(0, t - 2),
+                                                                    min(T, t + 3))]
+            c[t] = max([c[t]] + near)
+        curl[:, k] = c
+        pose[:, slots] = pose[:, slots] + torch.as_tensor(curl[:, k], dtype=torch.float32)[
+            :, None, None] * A[None]
+    return BodyParams(params.global_orient, params.transl, pose, params.shape), curl

@@ -1,0 +1,294 @@
+"""Stage II: human metrics on hand-made cases, the object's signed distance against the exact
+one, contact-frame logic, the body refinement on known targets, the grasp, the animated glTF,
+and the whole run on a generated fridge scene (gt/ deleted)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from arthoi.metrics import human as hm
+
+
+def _plane_sdf(t, X):  # the half-space z < 0 is inside
+    return np.asarray(X)[:, 2]
+
+
+def test_contact_and_penetration_known_values():
+    T = 4
+    pts = np.zeros((T, 3, 3))
+    pts[:, :, 2] = [[0.5, 0.3, 0.01], [0.5, 0.3, 0.03], [0.5, -0.015, 0.2], [0.5, 0.3, 0.2]]
+    frames = np.array([True, True, True, False])
+    # Frame 0: 1 cm away; frame 1: 3 cm; frame 2: 1.5 cm inside (|d| = 1.5 cm).
+    assert hm.contact_percent(pts, _plane_sdf, frames, 0.02) == pytest.approx(200 / 3)
+    assert hm.contact_percent(pts, _plane_sdf, frames, 0.05) == pytest.approx(100.0)
+    assert np.isnan(hm.contact_percent(pts, _plane_sdf, np.zeros(T, bool)))
+    v = np.zeros((2, 4, 3))
+    v[0, :, 2] = [-0.001, 0.1, 0.1, 0.1]  # 25 % inside, shallow
+    v[1, :, 2] = [-0.03, -0.01, 0.1, 0.1]  # 50 % inside, one vertex deeper than 2 cm
+    share, deep = hm.penetration(v, _plane_sdf)
+    assert share == pytest.approx(37.5)
+    assert deep == pytest.approx(50.0)
+
+
+def test_foot_sliding_jerk_and_mpjpe_known_values():
+    T = 11
+    feet = np.zeros((T, 2, 3))
+    feet[:, 0, 0] = 0.01 * np.arange(T)  # a planted-height ankle sliding 1 cm per frame
+    feet[:, 1, 2] = 0.5  # a lifted toe: ignored
+    # Ankle: 10 steps of 1 cm at h = 0 (weight 2 - 2^0 = 1) over T frames; toe: 0.
+    expected = 100 * (10 * 0.01 / T + 0.0) / 2
+    assert hm.foot_sliding_cm(feet, np.array([0.08, 0.04])) == pytest.approx(expected)
+    feet[:, 0, 2] = 0.04  # half the ankle's limit: weight 2 - sqrt(2)
+    assert hm.foot_sliding_cm(feet, np.array([0.08, 0.04])) == pytest.approx(
+        expected * (2 - np.sqrt(2)))
+    fps, a = 30.0, 0.7
+    t = np.arange(20) / fps
+    X = np.zeros((20, 1, 3))
+    X[:, 0, 0] = a * t ** 3  # constant jerk 6a
+    assert hm.jerk(X, fps) == pytest.approx(6 * a, rel=1e-6)
+    assert hm.mpjpe_cm(X + np.array([0.03, 0.04, 0.0]), X) == pytest.approx(5.0)
+
+
+def test_grid_sdf_matches_the_exact_distance():
+    import trimesh
+
+    from arthoi.stage2.sdf import GridSDF, ObjectSDF, mesh_signed_distance
+
+    door = trimesh.creation.box((0.5, 0.02, 0.7))  # a thin panel: the hard case
+    g = GridSDF.from_mesh(door.vertices, door.faces, spacing=0.01)
+    rng = np.random.default_rng(0)
+    pts = door.sample(1500, seed=1) + rng.normal(0, 0.03, (1500, 3))
+    exact = mesh_signed_distance(door.vertices, door.faces, pts)
+    grid = g(torch.as_tensor(pts)).numpy()
+    assert np.abs(grid - exact).mean() < 5e-4
+    assert np.abs(grid - exact).max() < 5e-3
+    assert np.sign(grid[np.abs(exact) > 0.004]).tolist() == np.sign(
+        exact[np.abs(exact) > 0.004]).tolist()
+    far = np.array([[3.0, 0.0, 0.0]])
+    assert float(g(torch.as_tensor(far))) == pytest.approx(3.0 - 0.25, abs=1e-3)
+    # The moving part follows its pose: a point at P x sits where x sat.
+    base = trimesh.creation.box((0.6, 0.4, 0.1))
+    base.apply_translation([0, 0, -0.5])
+    sdf = ObjectSDF.from_meshes(base, door)
+    from arthoi.geometry import revolute_pose
+
+    P = revolute_pose(np.array([0.0, 0.0, 1.0]), np.array([0.25, 0.0, 0.0]), 1.0)
+    x = pts[:200]
+    moved = x @ P[:3, :3].T + P[:3, 3]
+    d = sdf(torch.as_tensor(moved, dtype=torch.float32)[None],
+            torch.as_tensor(P, dtype=torch.float32)[None])[0].numpy()
+    ref = np.minimum(mesh_signed_distance(door.vertices, door.faces, x),
+                     mesh_signed_distance(base.vertices, base.faces, moved))
+    assert np.abs(d - ref).max() < 5e-3
+
+
+def test_contact_runs_and_moving_frames():
+    from arthoi.stage2.contacts import clean_runs, moving_frames, progress
+
+    x = np.array([0, 1, 1, 0, 1, 1, 1, 0, 0, 0, 1, 0], bool)
+    # The one-frame gap is filled, the lone frame at 10 dropped.
+    assert clean_runs(x, 3).tolist() == [0, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0]
+    s = np.array([0.0, 0.0, 0.0, 0.1, 0.3, 0.5, 0.5, 0.5])
+    assert moving_frames(s, 0.01).tolist() == [0, 0, 1, 1, 1, 1, 0, 0]
+    P = np.tile(np.eye(4), (3, 1, 1))
+    P[1, 0, 3], P[2, 0, 3] = 0.1, 0.25
+    assert progress(P, np.zeros((5, 3))).tolist() == pytest.approx([0.0, 0.1, 0.25])
+
+
+class _Keypoints:
+    """Keypoints that agree with a known body: its own landmarks, projected."""
+
+    def __init__(self, uv):
+        T = len(uv)
+        self.uv = uv
+        self.confidence = np.ones(uv.shape[:2])
+        self.world = np.zeros((*uv.shape[:2], 3))
+        self.detected = np.ones(T, bool)
+
+    @property
+    def num_frames(self):
+        return len(self.uv)
+
+
+def _standing_motion(body, T):
+    """A relaxed standing body facing -y, feet on the floor, as an ``InitialMotion``."""
+    from arthoi.perception.body_fit import InitialMotion, fit_rig
+
+    rig = fit_rig(body)
+    p = body.zero_params(T)
+    p.body_pose[:, rig.free_index] = rig.relaxed
+    with torch.no_grad():
+        out = body.forward(p)
+    p.transl[:, 2] -= float(out.vertices[0, :, 2].min())
+    with torch.no_grad():
+        out = body.forward(p)
+    return InitialMotion(params=p, joints=out.joints.numpy(), joint_names=body.joint_names,
+                         keypoints2d_error_px=np.zeros(T), interpolated=np.zeros(T, bool),
+                         model=body.name)
+
+
+def test_refinement_reaches_contact_targets_and_stays_out_of_the_object(body):
+    import trimesh
+
+    from arthoi.config import BodyFitConfig, Stage2Config
+    from arthoi.perception.body_fit import project_landmarks
+    from arthoi.scene.format import Camera
+    from arthoi.stage2.contacts import ContactTargets
+    from arthoi.stage2.optimise import refine_human
+    from arthoi.stage2.sdf import ObjectSDF
+    from arthoi.geometry import look_at_T_cw
+
+    T = 4
+    motion = _standing_motion(body, T)
+    K = np.array([[300.0, 0, 127.5], [0, 300.0, 127.5], [0, 0, 1]])
+    cam = Camera(K=K, T_cw=look_at_T_cw(np.array([0.5, -3.0, 1.2]), np.array([0.0, 0.0, 0.9])),
+                 width=256, height=256)
+    kp = _Keypoints(project_landmarks(motion, body, cam))
+    hand = body.hand_vertex_ids("right")
+    with torch.no_grad():
+        v0 = body.forward(motion.params).vertices.numpy()
+    # A target ~20 cm in front of the right hand (the person faces -y); a wall of a box
+    # behind the target that the hand must not enter.
+    palm = v0[:, hand].mean(1)
+    target = palm + np.array([0.0, -0.18, 0.08])
+    wall = trimesh.creation.box((0.6, 0.2, 1.2))
+    wall.apply_translation([target[0, 0], target[0, 1] - 0.1 - 0.005, 1.0])
+    sdf = ObjectSDF.from_meshes(wall, None)
+    active = np.zeros((T, 2), bool)
+    active[:, 1] = True
+    targets = np.full((T, 2, 3), np.nan)
+    targets[:, 1] = target
+    contacts = ContactTargets(np.ones(T, bool), active, targets, targets.copy(), np.ones((T, 2)))
+    masks = np.ones((T, 256, 256), bool)
+    cfg = Stage2Config(iterations=120, grasp=False)
+    out = refine_human(body, motion, kp, masks, np.zeros_like(masks), cam,
+                       (np.array([0, 0, 1.0]), 0.0), sdf, np.tile(np.eye(4), (T, 1, 1)),
+                       contacts, cfg, BodyFitConfig())
+    V = out.vertices
+    before = np.linalg.norm(v0[:, hand] - target[:, None], axis=-1).min(1)
+    after = np.linalg.norm(V[:, hand] - target[:, None], axis=-1).min(1)
+    assert before.min() > 0.1
+    assert after.max() < 0.02
+    d = sdf(torch.as_tensor(V), torch.as_tensor(np.tile(np.eye(4), (T, 1, 1)))).numpy()
+    assert d.min() > -0.005
+    # Without the contact loss the hand stays where it was.
+    cfg.use_contact = False
+    out = refine_human(body, motion, kp, masks, np.zeros_like(masks), cam,
+                       (np.array([0, 0, 1.0]), 0.0), sdf, np.tile(np.eye(4), (T, 1, 1)),
+                       contacts, cfg, BodyFitConfig())
+    still = np.linalg.norm(out.vertices[:, hand] - target[:, None], axis=-1).min(1)
+    assert still.min() > 0.8 * before.min()
+
+
+def test_grasp_closes_fingers_until_they_touch(body):
+    import trimesh
+
+    from arthoi.config import Stage2Config
+    from arthoi.stage2.optimise import close_fingers, finger_chains
+    from arthoi.stage2.sdf import ObjectSDF
+
+    T = 3
+    motion = _standing_motion(body, T)
+    fingers = np.concatenate([body._vertices_of_joints(c) for c in finger_chains(body, "right")])
+    with torch.no_grad():
+        v0 = body.forward(motion.params).vertices.numpy()
+    cfg = Stage2Config()
+    far = trimesh.creation.box((0.1, 0.1, 0.1))
+    far.apply_translation([5.0, 5.0, 5.0])
+    active = np.zeros((T, 2), bool)
+    active[:, 1] = True
+    eye = np.tile(np.eye(4), (T, 1, 1))
+    # Nothing to touch: the fingers close all the way.
+    p, curl = close_fingers(body, motion.params, ObjectSDF.from_meshes(far, None), eye, active,
+                            cfg)
+    assert curl[:, 1] == pytest.approx(np.deg2rad(cfg.grasp_max_deg))
+    assert (curl[:, 0] == 0).all()
+    with torch.no_grad():
+        v1 = body.forward(p).vertices.numpy()
+    assert np.linalg.norm(v1[:, fingers] - v0[:, fingers], axis=-1).max() > 0.03
+    others = np.setdiff1d(np.arange(body.num_vertices), body.hand_vertex_ids("right"))
+    np.testing.assert_allclose(v1[:, others], v0[:, others], atol=1e-6)
+    # A small block where the middle fingertip passes at half the curl stops it part-way,
+    # outside the block.
+    half = Stage2Config(grasp_max_deg=cfg.grasp_max_deg / 2)
+    ph, _ = close_fingers(body, motion.params, ObjectSDF.from_meshes(far, None), eye, active,
+                          half)
+    with torch.no_grad():
+        tip = body.forward(ph).joints[0, body.joint_index("finger3-3.R")].numpy()
+    block = trimesh.creation.box((0.04, 0.04, 0.04))
+    block.apply_translation(tip)
+    sdf = ObjectSDF.from_meshes(block, None)
+    p, curl = close_fingers(body, motion.params, sdf, eye, active, cfg)
+    assert 0 < curl[0, 1] < np.deg2rad(cfg.grasp_max_deg / 2)
+    with torch.no_grad():
+        v2 = body.forward(p).vertices[:, fingers]
+    assert float(sdf(v2, torch.as_tensor(eye, dtype=torch.float32)).min()) >= (
+        -cfg.collision_margin_m)
+
+
+def test_scene_glb_reimports_with_frames_and_nodes(tmp_path):
+    import pygltflib
+    import trimesh
+
+    from arthoi.export.gltf import write_scene_glb
+    from arthoi.geometry import revolute_pose
+
+    T = 5
+    static = trimesh.creation.box((1, 1, 1))
+    door = trimesh.creation.box((0.5, 0.02, 0.8))
+    P = np.stack([revolute_pose(np.array([0, 0, 1.0]), np.zeros(3), a)
+                  for a in np.linspace(0, 1, T)])
+    human = trimesh.creation.icosphere(2)
+    verts = np.stack([human.vertices + [0, -1.0 - 0.1 * t, 0] for t in range(T)])
+    path = write_scene_glb(tmp_path / "scene.glb", 24.0, P, static, door, verts, human.faces)
+    g = pygltflib.GLTF2().load(str(path))
+    names = [n.name for n in g.nodes]
+    assert names[:3] == ["world", "object_static", "object_moving"]
+    assert sum(n.startswith("human_") for n in names) == T
+    assert len(g.animations) == 1
+    times = g.accessors[g.animations[0].samplers[0].input]
+    assert times.count == T and times.max[0] == pytest.approx((T - 1) / 24.0)
+    # The moving part's keyed rotation is the joint's: frame T-1 turns 1 rad about z.
+    ch = [c for c in g.animations[0].channels
+          if c.target.node == names.index("object_moving") and c.target.path == "rotation"][0]
+    acc = g.accessors[g.animations[0].samplers[ch.sampler].output]
+    view = g.bufferViews[acc.bufferView]
+    q = np.frombuffer(g.binary_blob()[view.byteOffset:view.byteOffset + view.byteLength],
+                      np.float32).reshape(T, 4)
+    assert 2 * np.degrees(np.arccos(abs(q[-1, 3]))) == pytest.approx(np.degrees(1.0), abs=1e-3)
+    loaded = trimesh.load(path)
+    assert len(loaded.geometry) == 2 + T
+
+
+@pytest.mark.slow
+def test_run_writes_stage2_outputs_without_gt(fridge_run, fridge_scene):
+    from arthoi.bench.stage2 import GroundTruth, human_metrics
+    from arthoi.body import load_body_model
+
+    for f in ("human.npz", "scene.glb", "overlay.mp4", "orbit.mp4"):
+        assert (fridge_run / f).stat().st_size > 0, f
+    with np.load(fridge_run / "human.npz") as h:
+        with np.load(fridge_run.parent / "with_gt" / "human.npz") as h2:
+            np.testing.assert_array_equal(h["joints"], h2["joints"])
+        T = len(h["joints"])
+        assert h["vertices"].shape[0] == T and h["contacts"].shape == (T, 2)
+        verts, joints, contacts = h["vertices"], h["joints"], h["contacts"]
+        init = h["initial_joints"]
+    run = json.loads((fridge_run / "run.json").read_text())
+    assert "stage2" in run["timings_s"]
+    body = load_body_model("anny")
+    gt = GroundTruth(fridge_scene.root)
+    m = human_metrics(gt, body, verts, joints, 24.0)
+    assert contacts.any(), "no contact frame found on a fridge being opened"
+    assert m["contact_pct"] >= 50.0
+    assert m["penetration_pct"] < 1.0
+    from arthoi.perception.body_fit import fit_rig
+
+    limbs = [body.joint_names.index(n) for n in fit_rig(body).limb_joints]
+    gt_idx = [gt.joint_names.index(body.joint_names[i]) for i in limbs]
+    init_mpjpe = hm.mpjpe_cm(init[:, limbs], gt.joints[:, gt_idx])
+    assert m["mpjpe_cm"] <= init_mpjpe + 0.5
