@@ -87,7 +87,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from arthoi.bench.stage2 import run_stage2_bench
 
         return run_stage2_bench(args.suite, ablations=args.ablations, json_path=args.json,
-                                scenes_dir=args.scenes)
+                                scenes_dir=args.scenes, categories=args.categories,
+                                object_source=args.object)
     if args.what == "perception":
         from arthoi.bench.perception import run_perception_bench
 
@@ -133,7 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=int, default=48)
     b.add_argument("--size", type=int, default=256)
     b.add_argument("--seeds", type=int, nargs="+", default=[0])
-    b.add_argument("--categories", nargs="+", choices=CATEGORIES)
+    b.add_argument("--categories", nargs="+", choices=CATEGORIES,
+                   help="generate, stage2: only these categories")
     b.add_argument("--sheets", help="generate: copy each scene's contact sheet into this folder")
     b.add_argument("--suite", default="smoke",
                    help="perception: scene suite (smoke: one seed per category; standard: two)")
@@ -141,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage1: also run without binding, tracking, rendering losses; stage2: "
                         "without contact, collision, foot-sliding losses; both: the "
                         "single-stage joint optimisation")
+    b.add_argument("--object", choices=["stage1", "gt"], default="stage1",
+                   help="stage2: refine on Stage I's object (default) or on the ground-truth "
+                        "articulation (Stage II alone)")
     b.add_argument("--scenes", help="perception, stage1, stage2: folder of the suite's generated scenes "
                                     "(default bench-scenes/SUITE; made once, then reused)")
     b.set_defaults(func=_cmd_bench)

@@ -617,6 +617,9 @@ class Stage2Config:
     max_contact_gap_m: float = 0.4
     """A contact whose lifted target lies farther than this from the initial hand is refused
     (a hand seen over the part but well in front of it)."""
+    release_distance_m: float = 0.05
+    """A contact run extends to neighbouring frames while the initial hand moves less than
+    this away from the held point (a hand that stays put still holds)."""
     min_contact_run: int = 3
     """Contact intervals shorter than this many frames are dropped; gaps up to it are filled."""
     max_lift_pixels: int = 48
@@ -679,6 +682,7 @@ class Stage2Config:
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage2.{name} must be in (0, 1), got {getattr(self, name)}")
         for name in ("hand_radius_scale", "hand_min_radius_px", "max_contact_gap_m",
+                     "release_distance_m",
                      "learning_rate", "silhouette_sigma_px", "prior_sigma_rad", "prior_sigma_m",
                      "contact_sigma_m", "sdf_spacing_m", "foot_contact_height_m",
                      "grasp_max_deg"):

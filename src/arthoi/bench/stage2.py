@@ -137,8 +137,24 @@ def evaluate_joint_optimisation(scene_dir: Path, scene, obs, config, body) -> di
     return m
 
 
+def gt_object(scene_dir: Path):
+    """The ground-truth articulation in the shape of a Stage-I result (labels, joint type and
+    motion): Stage II measured on the true object, apart from Stage I's errors."""
+    from types import SimpleNamespace
+
+    from arthoi.bench.stage1 import gt_articulation
+
+    gt, labels = gt_articulation(scene_dir)
+    joint = SimpleNamespace(type=gt["type"], poses=np.asarray(gt["part_poses"], np.float64))
+    return SimpleNamespace(labels=np.asarray(labels, bool), joint=joint)
+
+
 def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | None = None,
-                     scenes_dir: str | None = None, log=print) -> int:
+                     scenes_dir: str | None = None, categories: list[str] | None = None,
+                     object_source: str = "stage1", log=print) -> int:
+    """``object_source`` "stage1": Stage II on Stage I's reconstruction (the pipeline);
+    "gt": on the ground-truth articulation (a diagnostic of Stage II alone; no single-stage
+    baseline, which needs Stage I)."""
     from arthoi.bench.memory import peak_memory
     from arthoi.bench.stage1 import _table, result_metrics, summarise
     from arthoi.bench.suites import ensure_scenes, get_suite, scene_name
@@ -152,10 +168,13 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
     suite = get_suite(suite_name)
     scenes = ensure_scenes(suite, scenes_dir, log=log)
     variants = list(VARIANTS) if ablations else ["full"]
-    names = ["initial"] + variants + (["joint_optimisation"] if ablations else [])
+    with_jo = ablations and object_source != "gt"
+    names = ["initial"] + variants + (["joint_optimisation"] if with_jo else [])
     results: dict[str, list] = {v: [] for v in names}
     body = None
     for category, seed, path in scenes:
+        if categories and category not in categories:
+            continue
         name = scene_name(category, seed)
         scene = load_scene(path)
         base = Config()
@@ -164,15 +183,18 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
             log(f"{name:18s} no person: skipped")
             continue
         body = body or load_body_model(obs.motion.model)
-        try:
-            s1 = reconstruct_object(scene, obs, base)
-        except ArticulationError as exc:
-            for v in names:
-                results[v].append((name, {"error": f"stage I: {exc}"}))
-            log(f"{name:18s} stage I refused: {str(exc)[:80]}")
-            continue
-        s1_metrics = result_metrics(s1, path)
-        rot = s1_metrics["rotation_error_deg"]
+        if object_source == "gt":
+            s1, s1_metrics, rot = gt_object(path), {}, None
+        else:
+            try:
+                s1 = reconstruct_object(scene, obs, base)
+            except ArticulationError as exc:
+                for v in names:
+                    results[v].append((name, {"error": f"stage I: {exc}"}))
+                log(f"{name:18s} stage I refused: {str(exc)[:80]}")
+                continue
+            s1_metrics = result_metrics(s1, path)
+            rot = s1_metrics["rotation_error_deg"]
         with peak_memory() as mem:
             inputs = prepare_human(scene, obs, s1, base, body)
         for v in variants:
@@ -191,7 +213,7 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
             log(f"{name:18s} {v:16s} contact {m['contact_pct']:.1f}% pen "
                 f"{m['penetration_pct']:.2f}% slide {m['foot_sliding_cm']:.3f} cm MPJPE "
                 f"{m['mpjpe_cm']:.1f} (init {m['initial_mpjpe_cm']:.1f}) {m['time_s']:.1f} s")
-        if ablations:
+        if with_jo:
             m = evaluate_joint_optimisation(path, scene, obs, base, body)
             results["joint_optimisation"].append((name, m))
             log(f"{name:18s} joint_optimisation contact {m.get('contact_pct', float('nan')):.1f}%"
@@ -203,7 +225,7 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
     if json_path:
         from arthoi.io import write_json
 
-        write_json(json_path, {"suite": suite_name, "variants": {
+        write_json(json_path, {"suite": suite_name, "object": object_source, "variants": {
             v: {"scenes": {n: m for n, m in rows}, "summary": summarise(rows, _COLS)}
             for v, rows in results.items()}})
     return 0

@@ -5,7 +5,10 @@ keypoints, within the human mask) covers enough of the Stage-I moving part's ren
 The covered pixels are lifted onto the reconstructed object's surface at that frame (ray-splat
 intersection with the part moved by P(t)), so every target lies on the part and, kept in the
 part's own frame, moves with it. Frames where the joint state changes must be held by a hand:
-if none is seen on the part, the nearest hand is. Frames: world; pixels OpenCV.
+if none is seen on the part, the hand nearest its mask is; if no hand is seen at all (hidden
+behind the part or the body), the grasp of the nearest frame that has one is kept, fixed on the
+part. A run of contact frames extends while the initial hand stays near the held point.
+Frames: world; pixels OpenCV.
 """
 
 from __future__ import annotations
@@ -187,6 +190,29 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
                 active[t, k] = False
             elif not np.isfinite(local[t, k]).all():
                 local[t, k] = local[have[np.argmin(np.abs(have - t))], k]
+    # The part moves only while it is held, at a point fixed on the part: a moving frame
+    # where no hand was seen (hidden behind the part or the body) keeps the grasp of the
+    # nearest frame that has one.
+    held = np.nonzero(active.any(1))[0]
+    if len(held):
+        for t in np.nonzero(moving & ~active.any(1))[0]:
+            s = held[np.argmin(np.abs(held - t))]
+            for k in np.nonzero(active[s])[0]:
+                active[t, k], local[t, k] = True, local[s, k]
+    # A hand that stays where it held the part still holds it: runs extend, both ways, while
+    # the initial hand moves less than ``release_distance_m`` away from the held point.
+    for k in range(2):
+        for s0, e0 in _runs(active[:, k]):
+            for ends, step in (((e0 - 1), 1), (s0, -1)):
+                X = poses[ends, :3, :3] @ local[ends, k] + poses[ends, :3, 3]
+                d0 = np.linalg.norm(hand_joints[ends, k] - X)
+                t = ends + step
+                while 0 <= t < T and not active[t, k]:
+                    Xt = poses[t, :3, :3] @ local[ends, k] + poses[t, :3, 3]
+                    if np.linalg.norm(hand_joints[t, k] - Xt) - d0 > config.release_distance_m:
+                        break
+                    active[t, k], local[t, k] = True, local[ends, k]
+                    t += step
     local[~active] = np.nan
     targets = np.einsum("tij,tkj->tki", poses[:, :3, :3], local) + poses[:, None, :3, 3]
     return ContactTargets(interaction, active, targets, local, pixels * active)
