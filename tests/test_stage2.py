@@ -99,6 +99,38 @@ def test_contact_runs_and_moving_frames():
     assert progress(P, np.zeros((5, 3))).tolist() == pytest.approx([0.0, 0.1, 0.25])
 
 
+def test_holds_carry_over_hidden_and_still_frames():
+    from arthoi.geometry import revolute_pose
+    from arthoi.stage2.contacts import propagate_holds
+
+    T = 12
+    poses = np.stack([revolute_pose(np.array([0, 0, 1.0]), np.zeros(3), 0.1 * max(t - 2, 0))
+                      if t < 8 else revolute_pose(np.array([0, 0, 1.0]), np.zeros(3), 0.5)
+                      for t in range(T)])
+    moving = np.zeros(T, bool)
+    moving[2:8] = True
+    point = np.array([0.5, 0.0, 1.0])  # the handle, in the part's frame
+    active = np.zeros((T, 2), bool)
+    active[2:5, 0] = True  # seen holding at 2-4; hidden at 5-7 while the door still turns
+    local = np.full((T, 2, 3), np.nan)
+    local[2:5, 0] = point
+    hands = np.zeros((T, 2, 3))
+    hands[:, 0] = np.einsum("tij,j->ti", poses[:, :3, :3], point) + poses[:, :3, 3]
+    hands[9:, 0] += np.array([0.0, 0.3, 0.0])  # from frame 9 the hand has let go
+    hands[:2, 0] += np.array([0.0, 0.2, 0.0])  # before frame 2 it was on its way
+    hands[:, 1] = 5.0  # the other hand is far away
+    a, loc = propagate_holds(active, local, poses, hands, moving, 0.05)
+    # Moving frames 5-7 keep the grasp; frame 8 (still, hand in place) too; 0-1 and 9+ not.
+    assert a[:, 0].tolist() == [False, False] + [True] * 7 + [False] * 3
+    assert not a[:, 1].any()
+    np.testing.assert_allclose(loc[a[:, 0], 0], np.tile(point, (7, 1)))
+    assert not active[5:].any()  # the inputs are not modified
+    # A hand resting near the part is not holding it all clip long: at most max_frames.
+    hands[9:, 0] -= np.array([0.0, 0.3, 0.0])
+    a, _ = propagate_holds(active, local, poses, hands, moving, 0.05, max_frames=2)
+    assert a[:, 0].tolist() == [False, False] + [True] * 8 + [False] * 2
+
+
 class _Keypoints:
     """Keypoints that agree with a known body: its own landmarks, projected."""
 

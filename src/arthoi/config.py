@@ -620,6 +620,8 @@ class Stage2Config:
     release_distance_m: float = 0.05
     """A contact run extends to neighbouring frames while the initial hand moves less than
     this away from the held point (a hand that stays put still holds)."""
+    max_hold_frames: int = 8
+    """...and by at most this many frames each way."""
     min_contact_run: int = 3
     """Contact intervals shorter than this many frames are dropped; gaps up to it are filled."""
     max_lift_pixels: int = 48
@@ -694,7 +696,7 @@ class Stage2Config:
             if getattr(self, name) < 0:
                 raise ArthoiError(f"stage2.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("min_contact_pixels", "min_contact_run", "max_lift_pixels",
-                     "collision_vertices", "silhouette_vertices"):
+                     "max_hold_frames", "collision_vertices", "silhouette_vertices"):
             if getattr(self, name) < 1:
                 raise ArthoiError(f"stage2.{name} must be >= 1, got {getattr(self, name)}")
 

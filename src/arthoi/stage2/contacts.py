@@ -107,6 +107,45 @@ def clean_runs(x: np.ndarray, min_run: int) -> np.ndarray:
     return x
 
 
+def propagate_holds(active: np.ndarray, local: np.ndarray, poses: np.ndarray,
+                    hand_joints: np.ndarray, moving: np.ndarray, release_m: float,
+                    max_frames: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Carry grasps to frames without image evidence (copies returned).
+
+    - The part moves only while it is held, at a point fixed on the part: a moving frame
+      (``moving`` [T]) where no hand is active keeps the grasp of the nearest frame with one.
+    - A hand that stays where it held the part still holds it: each contact run extends, both
+      ways, by at most ``max_frames``, while the hand (``hand_joints`` [T, 2, 3], world)
+      moves less than ``release_m`` farther from the held point than it was at the run's end
+      (a hand resting near the part is not holding it for the whole clip).
+
+    Args:
+        active: [T, 2] bool; local: [T, 2, 3] held points in the part's frame (finite where
+            active); poses: [T, 4, 4] the part's motion.
+    """
+    active, local = active.copy(), local.copy()
+    T = len(active)
+    held = np.nonzero(active.any(1))[0]
+    if len(held):
+        for t in np.nonzero(moving & ~active.any(1))[0]:
+            s = held[np.argmin(np.abs(held - t))]
+            for k in np.nonzero(active[s])[0]:
+                active[t, k], local[t, k] = True, local[s, k]
+    for k in range(2):
+        for s0, e0 in _runs(active[:, k]):
+            for end, step in ((e0 - 1, 1), (s0, -1)):
+                X = poses[end, :3, :3] @ local[end, k] + poses[end, :3, 3]
+                d0 = np.linalg.norm(hand_joints[end, k] - X)
+                t = end + step
+                while 0 <= t < T and not active[t, k] and abs(t - end) <= max_frames:
+                    Xt = poses[t, :3, :3] @ local[end, k] + poses[t, :3, 3]
+                    if np.linalg.norm(hand_joints[t, k] - Xt) - d0 > release_m:
+                        break
+                    active[t, k], local[t, k] = True, local[end, k]
+                    t += step
+    return active, local
+
+
 def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
                   hand_joints: np.ndarray, config, full_view=None) -> ContactTargets:
     """Contact frames and 3D targets.
@@ -190,29 +229,8 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
                 active[t, k] = False
             elif not np.isfinite(local[t, k]).all():
                 local[t, k] = local[have[np.argmin(np.abs(have - t))], k]
-    # The part moves only while it is held, at a point fixed on the part: a moving frame
-    # where no hand was seen (hidden behind the part or the body) keeps the grasp of the
-    # nearest frame that has one.
-    held = np.nonzero(active.any(1))[0]
-    if len(held):
-        for t in np.nonzero(moving & ~active.any(1))[0]:
-            s = held[np.argmin(np.abs(held - t))]
-            for k in np.nonzero(active[s])[0]:
-                active[t, k], local[t, k] = True, local[s, k]
-    # A hand that stays where it held the part still holds it: runs extend, both ways, while
-    # the initial hand moves less than ``release_distance_m`` away from the held point.
-    for k in range(2):
-        for s0, e0 in _runs(active[:, k]):
-            for ends, step in (((e0 - 1), 1), (s0, -1)):
-                X = poses[ends, :3, :3] @ local[ends, k] + poses[ends, :3, 3]
-                d0 = np.linalg.norm(hand_joints[ends, k] - X)
-                t = ends + step
-                while 0 <= t < T and not active[t, k]:
-                    Xt = poses[t, :3, :3] @ local[ends, k] + poses[t, :3, 3]
-                    if np.linalg.norm(hand_joints[t, k] - Xt) - d0 > config.release_distance_m:
-                        break
-                    active[t, k], local[t, k] = True, local[ends, k]
-                    t += step
+    active, local = propagate_holds(active, local, poses, hand_joints, moving,
+                                    config.release_distance_m, config.max_hold_frames)
     local[~active] = np.nan
     targets = np.einsum("tij,tkj->tki", poses[:, :3, :3], local) + poses[:, None, :3, 3]
     return ContactTargets(interaction, active, targets, local, pixels * active)
