@@ -32,6 +32,10 @@ class GenerateConfig:
     strict: bool = False
     """Fail instead of writing a scene whose motion misses the contact/penetration tolerances
     (the scene's gt/meta.json records the measured quality either way)."""
+    num_threads: int = 1
+    """torch CPU threads while generating. Fixed, so a scene is the same on every machine
+    (thread counts change float sums in the body-model IK, and so the motion and the chosen
+    camera); one thread is also the fastest for these small tensors."""
     contact_tolerance_m: float = 0.02
     """Largest distance from the holding hand to the handle on a contact frame (accepted)."""
     penetration_tolerance_m: float = 0.01

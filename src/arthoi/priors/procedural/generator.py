@@ -27,6 +27,7 @@ from arthoi.priors.procedural.prompt import parse_prompt
 from arthoi.priors.procedural.render import (
     HUMAN, OBJECT_MOVING, OBJECT_STATIC, Light, SceneRenderer)
 from arthoi.priors.procedural.sampling import sample_gaussians
+from arthoi.runtime import torch_threads
 from arthoi.scene.format import SCENE_FORMAT
 from arthoi.scene.gaussians import write_gaussians_ply
 from arthoi.scene.video import write_depth_png, write_mask_png, write_video
@@ -224,6 +225,12 @@ def generate_scene(prompt: str, out: Path, category: str | None = None, seed: in
     """
     cfg = config or GenerateConfig()
     cfg.validate()
+    with torch_threads(cfg.num_threads):
+        return _generate(prompt, Path(out), category, seed, cfg)
+
+
+def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: GenerateConfig
+              ) -> GeneratedScene:
     category, action = parse_prompt(prompt, category)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
