@@ -41,14 +41,20 @@ def body():
 @pytest.fixture(scope="session")
 def fridge_run(fridge_scene, tmp_path_factory):
     """``arthoi run`` (both stages) on a copy of the fridge scene with gt/ deleted; the same
-    run with gt/ present sits beside it in ``with_gt``."""
+    run with gt/ present sits beside it in ``with_gt``. Both read the observations from the
+    scene's cache (computed first), so their inputs are bit-identical and any difference
+    could only come from gt/."""
     import shutil
 
+    from arthoi.config import Config
+    from arthoi.perception.observe import observe
     from arthoi.run import run_scene
+    from arthoi.scene.format import load_scene
 
     root = tmp_path_factory.mktemp("runs")
     scene = root / "scene"
     shutil.copytree(fridge_scene.root, scene)
+    observe(load_scene(scene), Config())
     run_scene(scene, root / "with_gt", log=lambda *a: None)
     shutil.rmtree(scene / "gt")
     run_scene(scene, root / "run", log=lambda *a: None)
