@@ -77,14 +77,13 @@ def run_scene(scene_dir: str | Path, out: str | Path, config: Config | None = No
 
 def write_outputs(folder: Path, scene, obs, poses, static, moving, human) -> None:
     """human.npz (with a person), scene.glb, overlay.mp4 and orbit.mp4 into ``folder``."""
-    from arthoi.body import load_body_model
     from arthoi.export.gltf import write_scene_glb
     from arthoi.export.video import write_videos
 
     verts = faces = hands = contacts = None
     if human is not None:
         m = human.motion
-        body = load_body_model(obs.motion.model)
+        body = human.body
         faces = body.faces
         verts, contacts = m.vertices, m.contacts
         hands = {s: body.hand_vertex_ids(s) for s in ("left", "right")}

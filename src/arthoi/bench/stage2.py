@@ -85,36 +85,43 @@ def human_metrics(gt: GroundTruth, body, vertices: np.ndarray, joints: np.ndarra
     }
 
 
-def _initial_vertices(body, params) -> tuple[np.ndarray, np.ndarray]:
-    import torch
+class Reference:
+    """What a scene's Stage II rows are measured against, computed once per scene: the
+    ground truth, and the initial motion's vertices, joints and metrics."""
 
-    with torch.no_grad():
-        out = body.forward(params)
-    return out.vertices.numpy(), out.joints.numpy()
+    def __init__(self, scene_dir: Path, scene, obs, body):
+        import torch
+
+        self.gt = GroundTruth(scene_dir)
+        self.floor = (scene.floor_normal, scene.floor_offset)
+        self.fps = scene.fps
+        with torch.no_grad():
+            out = body.forward(obs.motion.params)
+        self.vertices, self.joints = out.vertices.numpy(), out.joints.numpy()
+        self.initial = self.metrics(body, self.vertices, self.joints)
+
+    def metrics(self, body, vertices: np.ndarray, joints: np.ndarray) -> dict:
+        return human_metrics(self.gt, body, vertices, joints, self.fps, self.floor)
 
 
-def evaluate(scene_dir: Path, scene, obs, stage1, config, body, inputs=None) -> dict:
+def evaluate(ref: Reference, scene, obs, stage1, config, body, inputs=None) -> dict:
     """Stage II on one scene; the refined and the initial motions' metrics, time, memory.
     ``inputs`` (``prepare_human``'s, shared by the ablations) are timed into the first use."""
     from arthoi.bench.memory import peak_memory
     from arthoi.stage2.pipeline import reconstruct_human
 
-    gt = GroundTruth(scene_dir)
-    floor = (scene.floor_normal, scene.floor_offset)
     with peak_memory() as mem:
         r = reconstruct_human(scene, obs, stage1, config, body=body, inputs=inputs)
-    dt = r.timings["total"]
-    m = human_metrics(gt, body, r.motion.vertices, r.motion.joints, scene.fps, floor)
-    v0, j0 = _initial_vertices(body, obs.motion.params)
-    init = human_metrics(gt, body, v0, j0, scene.fps, floor)
-    m.update({f"initial_{k}": v for k, v in init.items()})
-    m.update(time_s=dt, peak_mb=mem["peak_mb"], timings=r.timings, losses=r.motion.losses,
-             contact_frames=int(r.contacts.active.any(1).sum()),
-             gt_contact_frames=int(gt.contacts.any(1).sum()))
+    m = ref.metrics(body, r.motion.vertices, r.motion.joints)
+    m.update({f"initial_{k}": v for k, v in ref.initial.items()})
+    m.update(time_s=r.timings["total"], peak_mb=mem["peak_mb"], timings=r.timings,
+             losses=r.motion.losses, contact_frames=int(r.contacts.active.any(1).sum()),
+             gt_contact_frames=int(ref.gt.contacts.any(1).sum()))
     return m
 
 
-def evaluate_joint_optimisation(scene_dir: Path, scene, obs, config, body) -> dict:
+def evaluate_joint_optimisation(ref: Reference, scene_dir: Path, scene, obs, config,
+                                body) -> dict:
     """The single-stage baseline: Stage I with the human coupled in; the body is the initial
     motion moved by the per-frame offsets that optimisation found."""
     from arthoi.bench.stage1 import result_metrics
@@ -128,11 +135,9 @@ def evaluate_joint_optimisation(scene_dir: Path, scene, obs, config, body) -> di
     except ArticulationError as exc:
         return {"error": str(exc), "time_s": time.perf_counter() - t0}
     dt = time.perf_counter() - t0
-    gt = GroundTruth(scene_dir)
-    v0, j0 = _initial_vertices(body, obs.motion.params)
-    off = np.zeros((len(j0), 3)) if r.human_offsets is None else np.asarray(r.human_offsets)
-    m = human_metrics(gt, body, v0 + off[:, None], j0 + off[:, None], scene.fps,
-                      (scene.floor_normal, scene.floor_offset))
+    off = (np.zeros((len(ref.joints), 3)) if r.human_offsets is None
+           else np.asarray(r.human_offsets))
+    m = ref.metrics(body, ref.vertices + off[:, None], ref.joints + off[:, None])
     m.update(rotation_error_deg=result_metrics(r, scene_dir)["rotation_error_deg"], time_s=dt)
     return m
 
@@ -195,13 +200,14 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
                 continue
             s1_metrics = result_metrics(s1, path)
             rot = s1_metrics["rotation_error_deg"]
+        ref = Reference(path, scene, obs, body)
         with peak_memory() as mem:
             inputs = prepare_human(scene, obs, s1, base, body)
         for v in variants:
             cfg = copy.deepcopy(base)
             for k, val in VARIANTS[v].items():
                 setattr(cfg.stage2, k, val)
-            m = evaluate(path, scene, obs, s1, cfg, body, inputs)
+            m = evaluate(ref, scene, obs, s1, cfg, body, inputs)
             m["peak_mb"] = max(m["peak_mb"], mem["peak_mb"])
             m["rotation_error_deg"] = rot
             results[v].append((name, m))
@@ -214,7 +220,7 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
                 f"{m['penetration_pct']:.2f}% slide {m['foot_sliding_cm']:.3f} cm MPJPE "
                 f"{m['mpjpe_cm']:.1f} (init {m['initial_mpjpe_cm']:.1f}) {m['time_s']:.1f} s")
         if with_jo:
-            m = evaluate_joint_optimisation(path, scene, obs, base, body)
+            m = evaluate_joint_optimisation(ref, path, scene, obs, base, body)
             results["joint_optimisation"].append((name, m))
             log(f"{name:18s} joint_optimisation contact {m.get('contact_pct', float('nan')):.1f}%"
                 f" s1 rot {m.get('rotation_error_deg') or float('nan'):.2f}")

@@ -42,9 +42,8 @@ class _Builder:
         self.views.append(g.BufferView(buffer=0, byteOffset=len(self.blob),
                                        byteLength=data.nbytes, target=target))
         self.blob.extend(data.tobytes())
-        count = data.shape[0] if kind != "SCALAR" or data.ndim > 0 else 1
-        acc = g.Accessor(bufferView=len(self.views) - 1, componentType=comp, count=int(count),
-                         type=kind)
+        acc = g.Accessor(bufferView=len(self.views) - 1, componentType=comp,
+                         count=int(data.shape[0]), type=kind)
         if minmax:
             flat = data.reshape(len(data), -1)
             acc.min = flat.min(0).astype(float).tolist()

@@ -26,6 +26,7 @@ class Stage2Result:
 
     Attributes:
         motion: the refined body.
+        body: the body model it was refined with.
         contacts: the contact frames and targets.
         initial_joints: [T, J, 3] the initial motion's joints (for comparison).
         notes: what was left out (no mesh: no collision term).
@@ -33,6 +34,7 @@ class Stage2Result:
     """
 
     motion: HumanMotion
+    body: object
     contacts: ContactTargets
     initial_joints: np.ndarray
     notes: list[str] = field(default_factory=list)
@@ -115,4 +117,5 @@ def reconstruct_human(scene, obs, stage1, config: Config | None = None, body=Non
                           inputs.contacts, cfg.stage2, cfg.body_fit)
     timings = {**inputs.timings, **motion.timings,
                "total": time.perf_counter() - t0 + sum(inputs.timings.values())}
-    return Stage2Result(motion, inputs.contacts, obs.motion.joints, list(inputs.notes), timings)
+    return Stage2Result(motion, inputs.body, inputs.contacts, obs.motion.joints,
+                        list(inputs.notes), timings)
