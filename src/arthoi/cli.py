@@ -82,6 +82,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from arthoi.bench.stage1 import run_stage1_bench
 
         return run_stage1_bench(args.suite, ablations=args.ablations, json_path=args.json,
+                                categories=args.categories,
                                 scenes_dir=args.scenes)
     if args.what == "stage2":
         from arthoi.bench.stage2 import run_stage2_bench
@@ -135,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--size", type=int, default=256)
     b.add_argument("--seeds", type=int, nargs="+", default=[0])
     b.add_argument("--categories", nargs="+", choices=CATEGORIES,
-                   help="generate, stage2: only these categories")
+                   help="generate, stage1, stage2: only these categories")
     b.add_argument("--sheets", help="generate: copy each scene's contact sheet into this folder")
     b.add_argument("--suite", default="smoke",
                    help="perception: scene suite (smoke: one seed per category; standard: two)")

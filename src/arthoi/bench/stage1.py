@@ -143,7 +143,8 @@ def summarise(rows: list[tuple[str, dict]], cols=None) -> dict:
 
 
 def run_stage1_bench(suite_name: str, ablations: bool = False, json_path: str | None = None,
-                     scenes_dir: str | None = None, log=print) -> int:
+                     scenes_dir: str | None = None, categories: list[str] | None = None,
+                     log=print) -> int:
     from arthoi.bench.suites import ensure_scenes, get_suite, scene_name
     from arthoi.config import Config
     from arthoi.perception.observe import observe
@@ -154,6 +155,8 @@ def run_stage1_bench(suite_name: str, ablations: bool = False, json_path: str | 
     variants = VARIANTS if ablations else {"full": {}}
     results: dict[str, list] = {v: [] for v in variants}
     for category, seed, path in scenes:
+        if categories and category not in categories:
+            continue
         name = scene_name(category, seed)
         scene = load_scene(path)
         base = Config()

@@ -355,8 +355,8 @@ def make_laptop(rng) -> ProceduralObject:
 
 
 def make_box(rng, pull: bool = False) -> ProceduralObject:
-    """A rigid box on the floor; pushed away (-y) with palms on its front face, or pulled
-    towards the person (+y) holding its side faces."""
+    """A rigid box on the floor; pushed away (-y) with the palms on its top by the front edge,
+    or pulled towards the person (+y) holding its side faces."""
     W, D, H = rng.uniform(0.4, 0.6), rng.uniform(0.4, 0.6), rng.uniform(0.9, 1.1)
     mats = {"box": Material("box", tx.cardboard(rng), max(W, D, H) * 1.05, 0.9)
             if rng.random() < 0.6 else Material("box", tx.wood(rng), 0.5)}
@@ -367,8 +367,11 @@ def make_box(rng, pull: bool = False) -> ProceduralObject:
             grasps.append(Grasp(side, np.array([sx * W / 2, -min(0.1, D / 4), H * 0.75]),
                                 np.array([sx, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])))
         else:
-            grasps.append(Grasp(side, np.array([sx * W * 0.3, 0.0, H * 0.8]),
-                                np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])))
+            # Palms on the top just behind the front edge, fingers forward: how one pushes a
+            # waist-high box (palms flat on its front face would need the arms below the hips).
+            # The grasp point is the palm's centre, half a hand's thickness above the top.
+            grasps.append(Grasp(side, np.array([sx * W * 0.3, -min(0.08, D / 5), H + 0.03]),
+                                np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])))
     travel = rng.uniform(0.12, 0.2)  # one push or pull without stepping
     axis = np.array([0.0, 1.0, 0.0]) if pull else np.array([0.0, -1.0, 0.0])
     return ProceduralObject("box", "free", axis, np.array([0.0, -D / 2, H / 2]),

@@ -101,10 +101,10 @@ def _room(obj: ProceduralObject, rng: np.random.Generator):
     side = float(rng.uniform(2.6, 3.4))
     I = np.eye(3)
     room = [Primitive("box", np.array([12.0, 12.0, 0.02]), make_se3(I, [0, 3.0, -0.01]), "floor"),
-            Primitive("box", np.array([12.0, 0.05, 3.2]), make_se3(I, [0, back - 0.025, 1.6]),
+            Primitive("box", np.array([12.0, 0.05, 5.0]), make_se3(I, [0, back - 0.025, 2.5]),
                       "wall"),
-            Primitive("box", np.array([0.05, 12.0, 3.2]), make_se3(I, [-side, 3.0, 1.6]), "wall"),
-            Primitive("box", np.array([0.05, 12.0, 3.2]), make_se3(I, [side, 3.0, 1.6]), "wall")]
+            Primitive("box", np.array([0.05, 12.0, 5.0]), make_se3(I, [-side, 3.0, 2.5]), "wall"),
+            Primitive("box", np.array([0.05, 12.0, 5.0]), make_se3(I, [side, 3.0, 2.5]), "wall")]
     return room, mats, side
 
 
@@ -115,35 +115,74 @@ def _project(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray) -> tuple[np.ndarray
     return (xc @ K.T)[..., :2] / np.maximum(z, 1e-6)[..., None], z
 
 
-def _view_score(K: np.ndarray, T_cw: np.ndarray, part: np.ndarray, human: np.ndarray,
-                size: int, cell: int = 6) -> float:
-    """How well a camera shows the interaction: the median image travel (px) of the moving
-    part's points from the first sampled frame, times the share of them the person leaves
-    visible (not behind the person's sampled vertices, splatted to ``cell``-px cells). part [S, M, 3] and human [S, H, 3] world points at S sampled frames."""
-    uv, z = _project(K, T_cw, part)
-    travel = float(np.median(np.linalg.norm(uv - uv[:1], axis=-1).max(0)))
-    huv, hz = _project(K, T_cw, human)
+def _surface_samples(mesh, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Area-uniform points [count, 3] on a mesh and their outward normals [count, 3]."""
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    pts, face = trimesh.sample.sample_surface(tm, count, seed=0)
+    n = mesh.normals[mesh.faces[face]].mean(1)
+    return pts, n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def _visible(uv: np.ndarray, z: np.ndarray, occluders: list[tuple[np.ndarray, np.ndarray]],
+             size: int, cell: int, tol: float) -> np.ndarray:
+    """[M] bool: points (pixels uv [M, 2], depth z [M]) not behind any occluder point
+    (splatted to ``cell``-px cells of a coarse depth buffer) by more than ``tol`` m."""
     n = size // cell + 1
-    visible = []
+    zbuf = np.full((n, n), np.inf)
+    for ouv, oz in occluders:
+        keep = (oz > 0) & (ouv >= 0).all(-1) & (ouv < size).all(-1)
+        ij = (ouv[keep] // cell).astype(int)
+        np.minimum.at(zbuf, (ij[:, 1], ij[:, 0]), oz[keep])
+    ij = np.clip((uv // cell).astype(int), 0, n - 1)
+    inside = (uv >= 0).all(-1) & (uv < size).all(-1) & (z > 0)
+    return inside & (z <= zbuf[ij[:, 1], ij[:, 0]] + tol)
+
+
+def _view_score(K: np.ndarray, T_cw: np.ndarray, part: np.ndarray, normals: np.ndarray,
+                static: np.ndarray, human: np.ndarray, size: int, cell: int = 5,
+                cap_px: float = 24.0, tol: float = 0.05) -> float:
+    """How well a camera shows the part's motion to a point tracker: the image area (px) of
+    the moving part's surface seen in the first sampled frame, each point counted by how far
+    it has travelled (up to ``cap_px``, as a share of it) on the later sampled frames where it
+    is still seen, averaged over them. A
+    point is seen when it faces the camera and no point of the object or the person is in
+    front of it. A small term for the area seen in the first frame breaks ties between views
+    of a part that barely moves.
+
+    part [S, M, 3] / normals [S, M, 3]: the part's surface samples (world) at S sampled
+    frames; static [N, 3]: the rest of the object; human [S, H, 3]: body vertices."""
+    R = T_cw[:3, :3]
+    eye = -R.T @ T_cw[:3, 3]
+    uv, z = _project(K, T_cw, part)
+    suv, sz = _project(K, T_cw, static)
+    huv, hz = _project(K, T_cw, human)
+    seen = []
     for s in range(len(part)):
-        zbuf = np.full((n, n), np.inf)
-        ij = np.clip((huv[s] // cell).astype(int), 0, n - 1)
-        np.minimum.at(zbuf, (ij[:, 1], ij[:, 0]), hz[s])
-        pj = np.clip((uv[s] // cell).astype(int), 0, n - 1)
-        visible.append(float((z[s] < zbuf[pj[:, 1], pj[:, 0]]).mean()))
-    # +1 px: with no motion at all, the view that shows most of the part still wins.
-    return (travel + 1.0) * float(np.mean(visible))
+        facing = ((eye - part[s]) * normals[s]).sum(-1) > 0
+        occ = [(suv, sz), (huv[s], hz[s]), (uv[s], z[s])]
+        seen.append(facing & _visible(uv[s], z[s], occ, size, cell, tol))
+    seen = np.stack(seen)
+    travel = np.linalg.norm(uv - uv[:1], axis=-1)
+    # Averaged over the sampled frames: a tracker needs the part in view all along, not once.
+    gain = (np.minimum(travel, cap_px) / cap_px * (seen & seen[:1])).mean(0)
+    # Pixels per sample in the first frame: foreshortening and distance.
+    view = eye - part[0]
+    dist = np.linalg.norm(view, axis=-1)
+    cos = np.abs((view * normals[0]).sum(-1)) / np.maximum(dist, 1e-9)
+    area = K[0, 0] * K[1, 1] * cos / np.maximum(z[0], 1e-3) ** 2
+    area = area / len(area)
+    return float((area * gain).sum() + 0.05 * (area * seen[0]).sum())
 
 
 def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.ndarray,
-            human_frames: np.ndarray, side_wall: float, rng: np.random.Generator,
-            candidates: int = 8):
-    """Place a static camera like a person filming: eye height, a few metres away, aimed at
-    the interaction, backed off until object and person fit the frame with a margin. Of a few
-    random viewpoints in front of the object, the one that shows the part's motion best is
-    kept (``_view_score``): someone filming a door opening does not stand edge-on to it, and
-    films from the front-side (35-75 degrees off the object's front), not from behind the
-    person's back. part_pts [S, M, 3] / human_frames [S, H, 3]: sampled frames."""
+            part_normals: np.ndarray, static_pts: np.ndarray, human_frames: np.ndarray,
+            side_wall: float, rng: np.random.Generator, candidates: int = 12):
+    """Place a static camera like a person filming: eye height, aimed at the interaction,
+    as close as lets object and person fit the frame with a margin. Of a few random
+    viewpoints in front of the object (20-75 degrees off its front, either side: straight
+    on, the person stands between camera and handle), the one that shows the part's motion
+    best to a tracker is kept (``_view_score``). part_pts / part_normals [S, M, 3] and
+    human_frames [S, H, 3]: sampled frames; static_pts [N, 3]: the object's other parts."""
     fov = np.deg2rad(rng.uniform(52, 62))
     f = size / 2 / np.tan(fov / 2)
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
@@ -153,24 +192,24 @@ def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.
     margin = 0.05 * size
     best = None
     for _ in range(candidates):
-        # From the front-side: straight on, the person stands between camera and handle.
-        az = np.deg2rad(rng.choice([-1.0, 1.0]) * rng.uniform(35, 75))
+        az = np.deg2rad(rng.choice([-1.0, 1.0]) * rng.uniform(20, 75))
         height = rng.uniform(1.25, 1.7)
-        dist = rng.uniform(2.6, 3.2)
-        for _ in range(30):
+        dist = rng.uniform(1.5, 1.8)
+        for _ in range(40):
             eye = target + np.array([np.sin(az) * dist, np.cos(az) * dist, 0.0])
             eye[2] = height
             eye[0] = np.clip(eye[0], -side_wall + 0.3, side_wall - 0.3)
             T_cw = look_at_T_cw(eye, target)
             uv, z = _project(K, T_cw, pts)
             if (z > 0.3).all() and (uv > margin).all() and (uv < size - margin).all():
-                score = _view_score(K, T_cw, part_pts, human_frames, size)
-                log.debug("camera azimuth %.0f deg, %.1f m: view score %.2f",
-                         np.rad2deg(az), dist, score)
+                score = _view_score(K, T_cw, part_pts, part_normals, static_pts,
+                                    human_frames, size)
+                log.debug("camera azimuth %.0f deg, %.1f m: view score %.1f",
+                          np.rad2deg(az), dist, score)
                 if best is None or score > best[0]:
                     best = (score, T_cw)
                 break
-            dist *= 1.08
+            dist *= 1.05
     if best is None:
         raise GenerationError("could not place a camera that sees the whole interaction")
     return K, best[1]
@@ -319,16 +358,19 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
     room, room_mats, side_wall = _room(obj, rng)
     materials = {**obj.materials, **room_mats}
     obj_pts = np.concatenate([primitive_mesh(p).vertices for p in obj.primitives + obj.support])
-    part_mesh = merge_meshes([primitive_mesh(p) for p in obj.moving])
-    moving_pts = trimesh.Trimesh(part_mesh.vertices, part_mesh.faces, process=False).sample(
-        400, seed=0)
+    moving_pts, moving_n = _surface_samples(merge_meshes([primitive_mesh(p) for p in obj.moving]),
+                                            600)
+    static = [primitive_mesh(p) for p in obj.primitives + obj.support if not p.moving]
+    static_pts = (_surface_samples(merge_meshes(static), 5000)[0] if static
+                  else np.zeros((0, 3)))
     sampled = np.unique(np.linspace(0, T - 1, 12).round().astype(int))
     poses = [obj.part_pose(tl.states[t]) for t in sampled]
     part_pts = np.stack([moving_pts @ P[:3, :3].T + P[:3, 3] for P in poses])
+    part_n = np.stack([moving_n @ P[:3, :3].T for P in poses])
     obj_pts = np.concatenate([obj_pts, part_pts.reshape(-1, 3)])
     human_pts = vertices[:, :: 7].reshape(-1, 3)
-    K, T_cw = _camera(cfg.size, obj_pts, human_pts, part_pts, vertices[sampled, :: 7],
-                      side_wall, rng)
+    K, T_cw = _camera(cfg.size, obj_pts, human_pts, part_pts, part_n, static_pts,
+                      vertices[sampled, :: 3], side_wall, rng)
     lights, ambient = _lights(rng)
 
     # Render.
