@@ -85,6 +85,104 @@ def test_motion_of_two_joints_is_refused():
         choose_joint(np.concatenate([poses, second @ poses[-1]]), pts, False)
 
 
+def _door_tracks(kind: str, T: int = 12, seed: int = 0):
+    """A 0.5 x 0.7 m door (its Gaussians and 60 surface points) 2.5 m from a 96 px camera,
+    hinged on its left edge or sliding out of its front; the points' tracks under the true
+    joint with 0.2 px noise, and the true poses [T, 4, 4]."""
+    from arthoi.geometry import look_at_T_cw
+    from arthoi.scene.format import Camera
+    from arthoi.scene.gaussians import Gaussians
+
+    rng = np.random.default_rng(seed)
+    cam = Camera(K=np.array([[110.0, 0, 47.5], [0, 110.0, 47.5], [0, 0, 1]]),
+                 T_cw=look_at_T_cw(np.array([1.2, 2.2, 1.2]), np.array([0.0, 0.0, 0.6])),
+                 width=96, height=96)
+    door = np.stack([rng.uniform(-0.25, 0.25, 400), np.zeros(400), rng.uniform(0.25, 0.95, 400)],
+                    1)
+    body = np.stack([rng.uniform(-0.3, 0.3, 400), rng.uniform(-0.5, -0.02, 400),
+                     np.full(400, 0.2)], 1)
+    means = np.concatenate([door, body]).astype(np.float32)
+    n = len(means)
+    g = Gaussians(means, np.tile([1.0, 0, 0, 0], (n, 1)).astype(np.float32),
+                  np.full((n, 3), np.log(0.01), np.float32), np.full(n, 3.0, np.float32),
+                  rng.normal(0, 1, (n, 3)).astype(np.float32))
+    labels = np.arange(n) < 400
+    s = np.linspace(0, 1.0 if kind == "revolute" else 0.3, T) ** 1.5
+    poses = np.stack([revolute_pose([0, 0, 1.0], [-0.25, 0, 0], a) if kind == "revolute"
+                      else prismatic_pose(np.array([0, 1.0, 0]), a) for a in s])
+    x = door[rng.choice(400, 60, replace=False)]
+    px = np.stack([cam.project(x @ P[:3, :3].T + P[:3, 3])[0] for P in poses])
+    px = px + rng.normal(0, 0.2, px.shape)
+    return g, labels, cam, x, px, poses, s
+
+
+@pytest.mark.parametrize("kind", ["revolute", "prismatic"])
+def test_joint_type_is_chosen_by_the_tracks(kind):
+    """Per-frame poses that one view leaves ambiguous (here: each frame's rotation wrong by
+    up to 8 degrees, compensated in translation at the part's centre) still give the right
+    joint once each joint is fitted to all frames' tracks."""
+    from arthoi.geometry import rotation_angle
+    from arthoi.stage1.joint import select_joint, track_error_px
+    from arthoi.stage1.motion import prepare
+
+    g, labels, cam, x, px, poses, s = _door_tracks(kind)
+    T = len(poses)
+    frames = np.zeros((T, 96, 96, 3), np.uint8)
+    none = np.zeros((T, 96, 96), bool)
+    data = prepare(g, labels, cam, frames, none, none, ~none, x, px, np.ones((T, len(x)), bool),
+                   np.zeros((0, 2), np.int64))
+    rng = np.random.default_rng(1)
+    centre = x.mean(0)
+    noisy = poses.copy()
+    for t in range(1, T):
+        dR = axis_angle_matrix(rng.normal(size=3), np.radians(8.0) * t / T)
+        noisy[t, :3, :3] = dR @ poses[t, :3, :3]
+        moved = poses[t, :3, :3] @ centre + poses[t, :3, 3]
+        noisy[t, :3, 3] = moved - noisy[t, :3, :3] @ centre
+    joint, ev = select_joint(data, noisy, g.means[labels], False, np.ones(T, bool))
+    assert joint.type == kind, ev
+    assert track_error_px(data, joint) < 0.5
+    true_axis = [0, 0, 1.0] if kind == "revolute" else [0, 1.0, 0]
+    # A slide's component along the viewing ray shows only as perspective scale change: its
+    # direction is the less certain from tracks alone.
+    limit = 3.0 if kind == "revolute" else 10.0
+    assert axis_direction_error_deg(joint.axis, np.array(true_axis)) < limit
+    err = rotation_angle(np.einsum("tji,tjk->tik", joint.poses[:, :3, :3], poses[:, :3, :3]))
+    assert np.degrees(err).mean() < 2.0 and np.degrees(err).max() < 5.0
+    # A motion no joint explains (the tracks jump about) is refused.
+    wild = px + rng.normal(0, 15.0, px.shape)
+    wild[0] = px[0]
+    bad = prepare(g, labels, cam, frames, none, none, ~none, x, wild,
+                  np.ones((T, len(x)), bool), np.zeros((0, 2), np.int64))
+    with pytest.raises(ArticulationError, match="not explained by one joint"):
+        select_joint(bad, noisy, g.means[labels], False, np.ones(T, bool))
+
+
+def test_whole_object_moves_ignores_tracks_on_the_outline():
+    from arthoi.perception.tracks import Tracks
+    from arthoi.stage1.segment import TrackClasses, whole_object_moves
+
+    mask = np.zeros((64, 64), bool)
+    mask[10:50, 10:50] = True
+    yx = np.stack(np.meshgrid(np.arange(12, 49, 3), np.arange(12, 49, 3), indexing="ij"),
+                  -1).reshape(-1, 2)
+    xy = yx[:, ::-1].astype(np.float32)
+    T = 4
+    tracks = Tracks(np.repeat(xy[None], T, 0), np.ones((T, len(xy)), bool),
+                    np.zeros(len(xy), np.int64))
+    dist = np.minimum.reduce([yx[:, 0] - 10, 49 - yx[:, 0], yx[:, 1] - 10, 49 - yx[:, 1]])
+    outline = dist < 8
+    ids = np.arange(len(xy))
+    # Everything moves but the tracks by the outline (the background's): the whole object.
+    cl = TrackClasses(ids, ~outline, np.zeros(len(xy), np.float32), 5.0)
+    assert outline.sum() > 0.3 * len(xy)
+    assert whole_object_moves(tracks, cl, mask)
+    # A static region inside: a part moves, the rest does not.
+    inner_static = ~outline & (yx[:, 1] < 30)
+    cl = TrackClasses(ids, ~outline & ~inner_static, np.zeros(len(xy), np.float32), 5.0)
+    assert not whole_object_moves(tracks, cl, mask)
+
+
 @pytest.mark.parametrize("kind", ["revolute", "prismatic", "free"])
 def test_exports_load_in_mujoco_and_reproduce_poses(tmp_path, kind):
     import trimesh

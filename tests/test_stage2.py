@@ -163,6 +163,12 @@ def _standing_motion(body, T):
                          model=body.name)
 
 
+@pytest.fixture(params=["anny", "smplx"])
+def body(request, body):
+    """Stage II with each body backend: Anny, and SMPL-X from a synthetic model file."""
+    return body if request.param == "anny" else request.getfixturevalue("smplx_body")
+
+
 def test_refinement_reaches_contact_targets_and_stays_out_of_the_object(body):
     import trimesh
 

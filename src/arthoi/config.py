@@ -432,6 +432,10 @@ class Stage1Config:
     free_static_fraction: float = 0.05
     """When fewer than this fraction of the object's tracks stay static, the whole object
     moves: a free rigid body (no static part to hinge on)."""
+    free_interior_px: float = 8.0
+    """For that test only tracks at least this far inside the object's outline count: nearer,
+    the tracker's window (``tracks.lk_window`` = 15 px, half of it plus a pixel) holds the
+    background, which stays put while the object moves."""
 
     # Back-projection of the part masks onto the Gaussians (SPEC §3.2.3).
     visibility_tolerance_m: float = 0.015
@@ -470,11 +474,12 @@ class Stage1Config:
     quasi_static_quantile: float = 0.15
     """Dynamic tracks with the smallest displacement, this fraction, mark the hinge region
     (moving Gaussians near them in frame 0)..."""
-    quasi_static_ratio: float = 0.5
-    """...only when their displacement is below this fraction of the median dynamic track's:
-    a sliding part has no quasi-static region, and no pairs are bound."""
+    quasi_static_radius_px: float = 16.0
+    """...within this many pixels of one in frame 0 (the slowest tracks are the nearest to the
+    hinge, not on it)..."""
     quasi_static_max_m: float = 0.01
-    """...and, by the first motion estimate, move at most this much over the clip."""
+    """...and that the first motion estimate moves at most this much over the clip (a
+    sliding part has no such region, and no pairs are bound)."""
     binding_radius: float = 0.02
     """Static partners within this fraction of the object's bounding-box diagonal."""
     max_binding_pairs: int = 2000
@@ -547,6 +552,12 @@ class Stage1Config:
     # Joint fit (SPEC §3.2.6).
     prismatic_max_rotation_deg: float = 4.0
     """A part whose largest rotation stays below this slides (prismatic) rather than turns."""
+    revolute_margin_px: float = 0.3
+    """A hinge must reprojects the part's tracks better than a slide by this (median, px) to
+    be chosen for a part that barely turns (a far-off pivot imitates a slide)."""
+    max_track_error_px: float = 4.0
+    """Fitted to every frame's tracks, the better joint must leave them within this median
+    reprojection error (px); beyond it no one joint explains the motion (error)."""
     max_joint_residual: float = 0.05
     """Largest RMS distance between the per-frame motion and the best single joint, fraction
     of the part's bounding-box diagonal; beyond it no one joint explains the motion (error)."""
@@ -563,11 +574,13 @@ class Stage1Config:
     def validate(self) -> None:
         if not 0 < self.tau_f < 0.5:
             raise ArthoiError(f"stage1.tau_f must be in (0, 0.5), got {self.tau_f}")
+        if self.free_interior_px < 0:
+            raise ArthoiError("stage1.free_interior_px must be >= 0")
         if self.min_visible_frames < 2:
             raise ArthoiError("stage1.min_visible_frames must be >= 2")
         if self.min_dynamic_tracks < 3:
             raise ArthoiError("stage1.min_dynamic_tracks must be >= 3")
-        for name in ("free_static_fraction", "quasi_static_quantile", "quasi_static_ratio",
+        for name in ("free_static_fraction", "quasi_static_quantile",
                      "binding_radius", "moving_state_frac", "max_joint_residual"):
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage1.{name} must be in (0, 1), got {getattr(self, name)}")

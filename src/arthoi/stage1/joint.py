@@ -23,7 +23,7 @@ import torch
 from arthoi.config import Stage1Config
 from arthoi.errors import ArthoiError
 from arthoi.geometry import prismatic_pose, revolute_pose
-from arthoi.stage1.motion import (MotionData, _lbfgs, binding_loss, render_loss,
+from arthoi.stage1.motion import (MotionData, _lbfgs, binding_loss, project, render_loss,
                                   rotvec_to_matrix, track_loss)
 
 
@@ -155,6 +155,85 @@ def choose_joint(poses: np.ndarray, pts: np.ndarray, whole_object: bool,
     return joint, evidence
 
 
+def track_error_px(data: MotionData, joint: Joint) -> float:
+    """Median reprojection error (px) of the part's tracks (``data.track_*``) under the
+    joint's motion, over their visible frames after the first (inf without any)."""
+    errs = []
+    with torch.no_grad():
+        for t in range(1, data.num_frames):
+            vis = data.track_vis[t]
+            if not bool(vis.any()):
+                continue
+            P = torch.as_tensor(joint.poses[t], dtype=torch.float32)
+            x = data.track_x[vis] @ P[:3, :3].T + P[:3, 3]
+            errs.append((project(data, x) - data.track_px[t, vis]).norm(dim=-1))
+    return float(torch.cat(errs).median()) if errs else float("inf")
+
+
+def select_joint(data: MotionData, poses: np.ndarray, pts: np.ndarray, whole_object: bool,
+                 moved: np.ndarray, config: Stage1Config = Stage1Config()
+                 ) -> tuple[Joint, dict]:
+    """The joint type chosen by how well each joint, fitted in its own parameters to every
+    frame's tracks at once, reprojects them (the evidence per-frame poses give is weak: one
+    view leaves each frame's pose ambiguous between rotation and translation, a joint over
+    the clip is not). Revolute and prismatic are started from the per-frame motion
+    (:func:`choose_joint`'s fits) and refined on the tracks (``refine_joint``, render-free);
+    the revolute one wins only if it reprojects the tracks better by
+    ``revolute_margin_px`` (a hinge whose pivot is far away imitates a slide), or when the
+    per-frame motion turns too much to slide. Returns the (unrefined-by-rendering) joint and
+    the evidence, which adds each type's median track error.
+
+    Raises:
+        ArticulationError: even the better joint leaves the tracks more than
+            ``max_track_error_px`` off (no single joint explains the motion).
+    """
+    from arthoi.geometry import rotation_angle
+
+    if whole_object or not config.use_tracking or len(pts) < 3:
+        return choose_joint(poses, pts, whole_object, config)
+    size = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    max_rot = float(np.degrees(rotation_angle(poses[:, :3, :3]).max()))
+    centre = pts.mean(0)
+    travel = np.linalg.norm(np.einsum("tij,j->ti", poses[:, :3, :3], centre)
+                            + poses[:, :3, 3] - centre, axis=1)
+    fitted, err = {}, {}
+    for kind, fit in (("revolute", fit_revolute), ("prismatic", fit_prismatic)):
+        j = fit(poses, pts)
+        j.residual = _residual(poses, j.poses, pts, size)
+        fitted[kind] = refine_joint(data, j, moved, render=False)
+        err[kind] = track_error_px(data, fitted[kind])
+    evidence = {
+        "revolute_residual": fitted["revolute"].residual,
+        "prismatic_residual": fitted["prismatic"].residual,
+        "revolute_track_px": err["revolute"], "prismatic_track_px": err["prismatic"],
+        "max_rotation_deg": max_rot, "max_travel_m": float(travel.max()),
+        "part_size_m": size, "whole_object_moves": False,
+    }
+    turns = max_rot >= config.prismatic_max_rotation_deg
+    if err["revolute"] + config.revolute_margin_px <= err["prismatic"]:
+        kind = "revolute"
+        evidence["reason"] = (f"a hinge reprojects the tracks better ({err['revolute']:.2f} "
+                              f"vs {err['prismatic']:.2f} px sliding)")
+    elif turns and err["revolute"] <= err["prismatic"]:
+        kind = "revolute"
+        evidence["reason"] = (f"the part turns {max_rot:.1f} deg and a hinge reprojects the "
+                              f"tracks as well ({err['revolute']:.2f} vs "
+                              f"{err['prismatic']:.2f} px)")
+    else:
+        kind = "prismatic"
+        evidence["reason"] = (f"a slide reprojects the tracks as well as a hinge "
+                              f"({err['prismatic']:.2f} vs {err['revolute']:.2f} px)")
+    evidence["type"] = kind
+    best = min(err.values())
+    if best > config.max_track_error_px:
+        raise ArticulationError(
+            f"the part's motion is not explained by one joint: fitted to the tracks, a hinge "
+            f"leaves them {err['revolute']:.1f} px off and a slide {err['prismatic']:.1f} px "
+            f"(limit {config.max_track_error_px} px); largest rotation {max_rot:.1f} deg, "
+            f"travel {travel.max() * 100:.1f} cm")
+    return fitted[kind], evidence
+
+
 def _joint_poses(kind: str, u: torch.Tensor, p: torch.Tensor, s: torch.Tensor):
     a = u / u.norm()
     if kind == "revolute":
@@ -250,4 +329,4 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
 
 
 __all__ = ["ArticulationError", "Joint", "choose_joint", "fit_prismatic", "fit_revolute",
-           "free_joint", "refine_joint"]
+           "free_joint", "refine_joint", "select_joint", "track_error_px"]

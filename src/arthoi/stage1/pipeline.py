@@ -24,12 +24,12 @@ import numpy as np
 from arthoi.config import Config
 from arthoi.errors import ArthoiError
 from arthoi.scene.format import Scene
-from arthoi.stage1.joint import ArticulationError, Joint, choose_joint, refine_joint
+from arthoi.stage1.joint import ArticulationError, Joint, refine_joint, select_joint
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
 from arthoi.stage1.motion import FrameMotion, prepare, solve_frames
 from arthoi.stage1.segment import (classify_tracks, moved_frames, part_masks,
-                                   part_prompts, part_regions)
+                                   part_prompts, part_regions, whole_object_moves)
 
 log = logging.getLogger(__name__)
 
@@ -218,7 +218,7 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
             f"{scene.video}: the video shows no motion of the object: {n_dyn} of {n_obj} "
             f"object tracks moved more than tau_f = {classes.threshold_px:.1f} px (largest "
             f"displacement {biggest:.1f} px; at least {c.min_dynamic_tracks} needed)")
-    whole = (n_obj - n_dyn) < c.free_static_fraction * n_obj
+    whole = whole_object_moves(tracks, classes, obs.object_mask, c)
     moved = moved_frames(tracks, classes, c)
     lap("classify")
 
@@ -254,8 +254,7 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
         first_poses = first.poses
         if not whole and len(track_x) >= 3:
             try:
-                j0, _ = choose_joint(first.poses, track_x, False, c)
-                first_poses = refine_joint(data, j0, moved, render=False).poses
+                first_poses = select_joint(data, first.poses, track_x, False, moved, c)[0].poses
             except ArticulationError:
                 pass  # judged again on the final per-frame motion
     lap("first_motion")
@@ -294,11 +293,10 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
     pairs = no_pairs
     if c.use_binding and not whole:
         disp = classes.displacement[classes.dynamic]
-        q = np.quantile(disp, c.quasi_static_quantile)
-        if q < c.quasi_static_ratio * np.median(disp):
-            hinge = tracks.xy[0, classes.dynamic_ids[disp <= q]]
-            pairs = binding_pairs(g.means, labels, cam, depth0, hinge,
-                                  1.5 * cfg.tracks.grid_step, first_poses, c)
+        hinge = tracks.xy[0, classes.dynamic_ids[disp <= np.quantile(
+            disp, c.quasi_static_quantile)]]
+        pairs = binding_pairs(g.means, labels, cam, depth0, hinge, c.quasi_static_radius_px,
+                              first_poses, c)
     data = prepare(g, labels, cam, obs.frames, pm, hm, regions, track_x, track_px, track_vis,
                    pairs, c)
     coupling = None
@@ -313,7 +311,7 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
                           init=first_poses)
     lap("frame_motion")
 
-    joint, evidence = choose_joint(motion.poses, g.means[labels], whole, c)
+    joint, evidence = select_joint(data, motion.poses, g.means[labels], whole, moved, c)
     joint = refine_joint(data, joint, moved, coupling, motion.coupled)
     lap("joint")
     stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),

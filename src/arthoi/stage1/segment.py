@@ -66,6 +66,24 @@ def classify_tracks(tracks: Tracks, object_mask: np.ndarray, human_mask: np.ndar
     return TrackClasses(ids, disp > thr, disp, thr)
 
 
+def whole_object_moves(tracks: Tracks, classes: TrackClasses, object_mask: np.ndarray,
+                       config: Stage1Config = Stage1Config()) -> bool:
+    """Whether the whole object moves (a free rigid body): fewer than
+    ``free_static_fraction`` of the object's tracks stay static, counting only those at least
+    ``free_interior_px`` inside its frame-0 outline (object_mask [H, W] bool) when there are
+    enough of them."""
+    import cv2
+
+    dist = cv2.distanceTransform(object_mask.astype(np.uint8), cv2.DIST_L2, 3)
+    H, W = object_mask.shape
+    c = np.clip(np.round(tracks.xy[0, classes.object_ids]).astype(int), 0, [W - 1, H - 1])
+    inner = dist[c[:, 1], c[:, 0]] >= config.free_interior_px
+    if inner.sum() < config.min_dynamic_tracks:
+        inner[:] = True
+    static = int((~classes.dynamic & inner).sum())
+    return static < config.free_static_fraction * int(inner.sum())
+
+
 def moved_frames(tracks: Tracks, classes: TrackClasses,
                  config: Stage1Config = Stage1Config()) -> np.ndarray:
     """[T] bool: frames where the dynamic tracks have travelled at least
