@@ -1,4 +1,6 @@
+import json
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -56,10 +58,32 @@ def fridge_run(fridge_scene, tmp_path_factory):
     scene = root / "scene"
     shutil.copytree(fridge_scene.root, scene)
     observe(load_scene(scene), Config())
-    run_scene(scene, root / "with_gt", log=lambda *a: None)
+    # Every file the run with gt/ present opens or lists under gt/ (an audit hook cannot be
+    # removed: it records only while the flag is set).
+    gt = str(scene / "gt")
+    _GT_READS.clear()
+    _WATCH[0] = gt
+    try:
+        run_scene(scene, root / "with_gt", log=lambda *a: None)
+    finally:
+        _WATCH[0] = None
+    (root / "with_gt" / "gt_reads.json").write_text(json.dumps(_GT_READS))
     shutil.rmtree(scene / "gt")
     run_scene(scene, root / "run", log=lambda *a: None)
     return root / "run"
+
+
+_WATCH: list = [None]
+_GT_READS: list = []
+
+
+def _audit(event, args):
+    if _WATCH[0] and event in ("open", "os.listdir", "os.scandir") and args and \
+            str(args[0]).startswith(_WATCH[0]):
+        _GT_READS.append(str(args[0]))
+
+
+sys.addaudithook(_audit)
 
 
 # --- a synthetic SMPL-X model file (the licensed one is not available) -------------------

@@ -127,3 +127,26 @@ def test_cli_generate_end_to_end(tmp_path):
     scene = load_scene(out)
     assert scene.image_size == (128, 128)
     assert json.loads((out / "scene.json").read_text())["generator"]["category"] == "drawer"
+
+
+def test_view_score_counts_the_moving_surface_a_tracker_sees():
+    """A 0.4 m plate 2 m in front of an f = 200 px camera covers f^2 A / z^2 = 1600 px; moved
+    sideways 0.3 m (30 px, beyond the 24 px cap) on the second of two sampled frames it scores
+    1600 * mean(0, 1) + 0.05 * 1600 = 880. Hidden behind a wall, or turned away, it scores 0."""
+    from arthoi.geometry import look_at_T_cw
+    from arthoi.priors.procedural.generator import _view_score
+
+    K = np.array([[200.0, 0, 127.5], [0, 200.0, 127.5], [0, 0, 1]])
+    T_cw = look_at_T_cw(np.array([0.0, -2.0, 0.0]), np.zeros(3))
+    g = np.linspace(-0.2, 0.2, 41)
+    plate = np.stack(np.meshgrid(g, [0.0], g, indexing="ij"), -1).reshape(-1, 3)
+    part = np.stack([plate, plate + [0.3, 0.0, 0.0]])
+    towards = np.broadcast_to([0.0, -1.0, 0.0], part.shape)
+    nobody = np.full((2, 1, 3), 50.0)
+    none = np.zeros((0, 3))
+    score = _view_score(K, T_cw, part, towards, 0.16, none, nobody, 256)
+    assert score == pytest.approx(880.0, rel=0.05)
+    assert _view_score(K, T_cw, part, -towards, 0.16, none, nobody, 256) == 0.0
+    g2 = np.linspace(-0.6, 0.9, 80)
+    wall = np.stack(np.meshgrid(g2, [-0.5], g2, indexing="ij"), -1).reshape(-1, 3)
+    assert _view_score(K, T_cw, part, towards, 0.16, wall, nobody, 256) == 0.0

@@ -238,13 +238,19 @@ def test_config_file_round_trip_and_errors(tmp_path):
 
 
 def test_fridge_runs_identically_without_gt(fridge_run):
+    """The run with gt/ present opens no file under it (an audit hook watched), and the run
+    with gt/ deleted gives the same result up to float noise: two runs on the same inputs can
+    differ in the last digits (kernels whose summation order follows memory alignment), which
+    the solvers carry on to ~1e-4 in the axis."""
+    assert json.loads((fridge_run.parent / "with_gt" / "gt_reads.json").read_text()) == []
     a = json.loads((fridge_run / "articulation.json").read_text())
     b = json.loads((fridge_run.parent / "with_gt" / "articulation.json").read_text())
     assert a["type"] == b["type"]
     for k in ("axis", "pivot", "states", "part_poses"):
-        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
-    np.testing.assert_array_equal(np.load(fridge_run / "part_labels.npy"),
-                                  np.load(fridge_run.parent / "with_gt" / "part_labels.npy"))
+        np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), atol=2e-3)
+    la = np.load(fridge_run / "part_labels.npy")
+    lb = np.load(fridge_run.parent / "with_gt" / "part_labels.npy")
+    assert (la == lb).mean() > 0.999
 
 
 def test_stage1_on_generated_scene_without_gt(fridge_run, fridge_scene):

@@ -419,6 +419,11 @@ class BodyFitConfig:
 class Stage1Config:
     """Stage I, object articulation (SPEC §3.2). Defaults are SPEC's."""
 
+    num_threads: int = 1
+    """torch CPU threads during Stage I. Fixed, so the machine's core count does not change
+    the result (float sums in the rasteriser and the solvers depend on the thread count); 0
+    leaves torch's setting (faster on many cores)."""
+
     tau_f: float = 0.02
     """A track is dynamic when its largest displacement from its first visible position,
     over its visible frames, exceeds this fraction of the image diagonal."""
@@ -553,7 +558,7 @@ class Stage1Config:
     prismatic_max_rotation_deg: float = 4.0
     """A part whose largest rotation stays below this slides (prismatic) rather than turns."""
     revolute_margin_px: float = 0.3
-    """A hinge must reprojects the part's tracks better than a slide by this (median, px) to
+    """A hinge must reproject the part's tracks better than a slide by this (median, px) to
     be chosen for a part that barely turns (a far-off pivot imitates a slide)."""
     max_track_error_px: float = 4.0
     """Fitted to every frame's tracks, the better joint must leave them within this median
@@ -572,6 +577,8 @@ class Stage1Config:
     """Adam step of the joint parameters."""
 
     def validate(self) -> None:
+        if self.num_threads < 0:
+            raise ArthoiError("stage1.num_threads must be >= 0")
         if not 0 < self.tau_f < 0.5:
             raise ArthoiError(f"stage1.tau_f must be in (0, 0.5), got {self.tau_f}")
         if self.free_interior_px < 0:

@@ -7,10 +7,11 @@ Three models are fitted to the per-frame part poses P(t) (world frame, relative 
 - free: the whole object moves (6-DoF per frame; no static part to attach a joint to).
 
 Each model's residual is the RMS distance, over the part's points and the frames, between the
-per-frame pose and the model's pose, as a fraction of the part's size. The type is chosen from
-that evidence (:func:`choose_joint`), then :func:`refine_joint` re-optimises the chosen joint's
-own parameters over the whole clip with the Stage I losses, so the result is a valid
-articulation by construction.
+per-frame pose and the model's pose, as a fraction of the part's size (:func:`choose_joint`).
+The pipeline chooses the type with :func:`select_joint`: each model, started from that fit and
+re-fitted to every frame's tracks at once, is judged by how well it reprojects them. Then
+:func:`refine_joint` re-optimises the chosen joint's own parameters over the whole clip with
+the Stage I losses, so the result is a valid articulation by construction.
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ import numpy as np
 
 from arthoi.config import Config
 from arthoi.errors import ArthoiError
+from arthoi.runtime import torch_threads
 from arthoi.scene.format import Scene
 from arthoi.stage1.joint import ArticulationError, Joint, refine_joint, select_joint
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
@@ -192,12 +193,17 @@ def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage
         ArticulationError: the video shows no motion of the object, or no single joint
             explains it (the message gives the evidence).
     """
+    cfg = config or Config()
+    cfg.stage1.validate()
+    with torch_threads(cfg.stage1.num_threads):
+        return _reconstruct(scene, obs, cfg)
+
+
+def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     from arthoi.perception.object_view import render_object
     from arthoi.scene.gaussians import read_gaussians_ply
 
-    cfg = config or Config()
     c = cfg.stage1
-    c.validate()
     timings: dict[str, float] = {}
     clock = time.perf_counter()
 

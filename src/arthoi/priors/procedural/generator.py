@@ -115,12 +115,13 @@ def _project(K: np.ndarray, T_cw: np.ndarray, X: np.ndarray) -> tuple[np.ndarray
     return (xc @ K.T)[..., :2] / np.maximum(z, 1e-6)[..., None], z
 
 
-def _surface_samples(mesh, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """Area-uniform points [count, 3] on a mesh and their outward normals [count, 3]."""
+def _surface_samples(mesh, count: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Area-uniform points [count, 3] on a mesh, their outward normals [count, 3] and the
+    mesh's surface area (m^2)."""
     tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     pts, face = trimesh.sample.sample_surface(tm, count, seed=0)
     n = mesh.normals[mesh.faces[face]].mean(1)
-    return pts, n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    return pts, n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12), float(tm.area)
 
 
 def _visible(uv: np.ndarray, z: np.ndarray, occluders: list[tuple[np.ndarray, np.ndarray]],
@@ -139,7 +140,7 @@ def _visible(uv: np.ndarray, z: np.ndarray, occluders: list[tuple[np.ndarray, np
 
 
 def _view_score(K: np.ndarray, T_cw: np.ndarray, part: np.ndarray, normals: np.ndarray,
-                static: np.ndarray, human: np.ndarray, size: int, cell: int = 5,
+                area_m2: float, static: np.ndarray, human: np.ndarray, size: int, cell: int = 5,
                 cap_px: float = 24.0, tol: float = 0.05) -> float:
     """How well a camera shows the part's motion to a point tracker: the image area (px) of
     the moving part's surface seen in the first sampled frame, each point counted by how far
@@ -149,8 +150,9 @@ def _view_score(K: np.ndarray, T_cw: np.ndarray, part: np.ndarray, normals: np.n
     front of it. A small term for the area seen in the first frame breaks ties between views
     of a part that barely moves.
 
-    part [S, M, 3] / normals [S, M, 3]: the part's surface samples (world) at S sampled
-    frames; static [N, 3]: the rest of the object; human [S, H, 3]: body vertices."""
+    part [S, M, 3] / normals [S, M, 3]: the part's area-uniform surface samples (world) at S
+    sampled frames, area_m2 its surface area; static [N, 3]: the rest of the object; human
+    [S, H, 3]: body vertices."""
     R = T_cw[:3, :3]
     eye = -R.T @ T_cw[:3, 3]
     uv, z = _project(K, T_cw, part)
@@ -170,12 +172,13 @@ def _view_score(K: np.ndarray, T_cw: np.ndarray, part: np.ndarray, normals: np.n
     dist = np.linalg.norm(view, axis=-1)
     cos = np.abs((view * normals[0]).sum(-1)) / np.maximum(dist, 1e-9)
     area = K[0, 0] * K[1, 1] * cos / np.maximum(z[0], 1e-3) ** 2
-    area = area / len(area)
+    area = area * area_m2 / len(area)
     return float((area * gain).sum() + 0.05 * (area * seen[0]).sum())
 
 
 def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.ndarray,
-            part_normals: np.ndarray, static_pts: np.ndarray, human_frames: np.ndarray,
+            part_normals: np.ndarray, part_area: float, static_pts: np.ndarray,
+            human_frames: np.ndarray,
             side_wall: float, rng: np.random.Generator, candidates: int = 12):
     """Place a static camera like a person filming: eye height, aimed at the interaction,
     as close as lets object and person fit the frame with a margin. Of a few random
@@ -202,7 +205,7 @@ def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.
             T_cw = look_at_T_cw(eye, target)
             uv, z = _project(K, T_cw, pts)
             if (z > 0.3).all() and (uv > margin).all() and (uv < size - margin).all():
-                score = _view_score(K, T_cw, part_pts, part_normals, static_pts,
+                score = _view_score(K, T_cw, part_pts, part_normals, part_area, static_pts,
                                     human_frames, size)
                 log.debug("camera azimuth %.0f deg, %.1f m: view score %.1f",
                           np.rad2deg(az), dist, score)
@@ -358,8 +361,8 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
     room, room_mats, side_wall = _room(obj, rng)
     materials = {**obj.materials, **room_mats}
     obj_pts = np.concatenate([primitive_mesh(p).vertices for p in obj.primitives + obj.support])
-    moving_pts, moving_n = _surface_samples(merge_meshes([primitive_mesh(p) for p in obj.moving]),
-                                            600)
+    moving_pts, moving_n, moving_area = _surface_samples(
+        merge_meshes([primitive_mesh(p) for p in obj.moving]), 600)
     static = [primitive_mesh(p) for p in obj.primitives + obj.support if not p.moving]
     static_pts = (_surface_samples(merge_meshes(static), 5000)[0] if static
                   else np.zeros((0, 3)))
@@ -369,7 +372,7 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
     part_n = np.stack([moving_n @ P[:3, :3].T for P in poses])
     obj_pts = np.concatenate([obj_pts, part_pts.reshape(-1, 3)])
     human_pts = vertices[:, :: 7].reshape(-1, 3)
-    K, T_cw = _camera(cfg.size, obj_pts, human_pts, part_pts, part_n, static_pts,
+    K, T_cw = _camera(cfg.size, obj_pts, human_pts, part_pts, part_n, moving_area, static_pts,
                       vertices[sampled, :: 3], side_wall, rng)
     lights, ambient = _lights(rng)
 
