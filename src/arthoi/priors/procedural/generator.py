@@ -176,31 +176,15 @@ def _view_score(K: np.ndarray, T_cw: np.ndarray, part: np.ndarray, normals: np.n
     return float((area * gain).sum() + 0.05 * (area * seen[0]).sum())
 
 
-def _person_seen(K: np.ndarray, T_cw: np.ndarray, human: np.ndarray, part: np.ndarray,
-                 static: np.ndarray, size: int, cell: int = 5, tol: float = 0.05) -> float:
-    """The least share, over the sampled frames, of the person's vertices (human [S, H, 3])
-    that no point of the object (part [S, M, 3] at the same frames, static [N, 3]) hides: a
-    pose detector needs the person in view."""
-    huv, hz = _project(K, T_cw, human)
-    puv, pz = _project(K, T_cw, part)
-    occ_static = _project(K, T_cw, static)
-    shares = [float(_visible(huv[s], hz[s], [occ_static, (puv[s], pz[s])], size, cell,
-                             tol).mean()) for s in range(len(human))]
-    return min(shares)
-
-
 def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.ndarray,
             part_normals: np.ndarray, part_area: float, static_pts: np.ndarray,
             human_frames: np.ndarray,
-            side_wall: float, rng: np.random.Generator, candidates: int = 12,
-            person_min_seen: float = 0.7):
+            side_wall: float, rng: np.random.Generator, candidates: int = 12):
     """Place a static camera like a person filming: eye height, aimed at the interaction,
     as close as lets object and person fit the frame with a margin. Of a few random
     viewpoints in front of the object (20-75 degrees off its front, either side: straight
     on, the person stands between camera and handle), the one that shows the part's motion
-    best to a tracker is kept (``_view_score``), among those where the object hides at most
-    30 % of the person on every sampled frame (``_person_seen``; MediaPipe needs the body in
-    view; if none does, the one hiding least). part_pts / part_normals [S, M, 3] and
+    best to a tracker is kept (``_view_score``). part_pts / part_normals [S, M, 3] and
     human_frames [S, H, 3]: sampled frames; static_pts [N, 3]: the object's other parts."""
     fov = np.deg2rad(rng.uniform(52, 62))
     f = size / 2 / np.tan(fov / 2)
@@ -223,13 +207,10 @@ def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.
             if (z > 0.3).all() and (uv > margin).all() and (uv < size - margin).all():
                 score = _view_score(K, T_cw, part_pts, part_normals, part_area, static_pts,
                                     human_frames, size)
-                seen = _person_seen(K, T_cw, human_frames, part_pts, static_pts, size)
-                log.debug("camera azimuth %.0f deg, %.1f m: view score %.1f, person seen %.2f",
-                          np.rad2deg(az), dist, score, seen)
-                # Views that hide much of the person on some frame come after all others.
-                key = (seen >= person_min_seen, score if seen >= person_min_seen else seen)
-                if best is None or key > best[0]:
-                    best = (key, T_cw)
+                log.debug("camera azimuth %.0f deg, %.1f m: view score %.1f",
+                          np.rad2deg(az), dist, score)
+                if best is None or score > best[0]:
+                    best = (score, T_cw)
                 break
             dist *= 1.05
     if best is None:
