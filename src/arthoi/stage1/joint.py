@@ -74,6 +74,19 @@ def _signed(axis: np.ndarray, states: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return axis, states
 
 
+def _motion_summary(poses: np.ndarray, pts: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """The part's size (bounding-box diagonal of pts [M, 3], m), the largest rotation of
+    poses [T, 4, 4] (degrees) and its centre's travel per frame [T] (m)."""
+    from arthoi.geometry import rotation_angle
+
+    size = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    max_rot = float(np.degrees(rotation_angle(poses[:, :3, :3]).max()))
+    centre = pts.mean(0)
+    travel = np.linalg.norm(np.einsum("tij,j->ti", poses[:, :3, :3], centre)
+                            + poses[:, :3, 3] - centre, axis=1)
+    return size, max_rot, travel
+
+
 def fit_revolute(poses: np.ndarray, pts: np.ndarray) -> Joint:
     from scipy.spatial.transform import Rotation
 
@@ -119,16 +132,10 @@ def choose_joint(poses: np.ndarray, pts: np.ndarray, whole_object: bool,
     Raises:
         ArticulationError: no single joint explains the motion (both residuals too large).
     """
-    from arthoi.geometry import rotation_angle
-
-    size = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    size, max_rot, travel = _motion_summary(poses, pts)
     rev, pri = fit_revolute(poses, pts), fit_prismatic(poses, pts)
     rev.residual = _residual(poses, rev.poses, pts, size)
     pri.residual = _residual(poses, pri.poses, pts, size)
-    max_rot = float(np.degrees(rotation_angle(poses[:, :3, :3]).max()))
-    centre = pts.mean(0)
-    travel = np.linalg.norm(np.einsum("tij,j->ti", poses[:, :3, :3], centre)
-                            + poses[:, :3, 3] - centre, axis=1)
     evidence = {
         "revolute_residual": rev.residual, "prismatic_residual": pri.residual,
         "max_rotation_deg": max_rot, "max_travel_m": float(travel.max()),
@@ -188,15 +195,9 @@ def select_joint(data: MotionData, poses: np.ndarray, pts: np.ndarray, whole_obj
         ArticulationError: even the better joint leaves the tracks more than
             ``max_track_error_px`` off (no single joint explains the motion).
     """
-    from arthoi.geometry import rotation_angle
-
     if whole_object or not config.use_tracking or len(pts) < 3:
         return choose_joint(poses, pts, whole_object, config)
-    size = float(np.linalg.norm(pts.max(0) - pts.min(0)))
-    max_rot = float(np.degrees(rotation_angle(poses[:, :3, :3]).max()))
-    centre = pts.mean(0)
-    travel = np.linalg.norm(np.einsum("tij,j->ti", poses[:, :3, :3], centre)
-                            + poses[:, :3, 3] - centre, axis=1)
+    size, max_rot, travel = _motion_summary(poses, pts)
     fitted, err = {}, {}
     for kind, fit in (("revolute", fit_revolute), ("prismatic", fit_prismatic)):
         j = fit(poses, pts)

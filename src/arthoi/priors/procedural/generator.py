@@ -145,10 +145,9 @@ def _view_score(K: np.ndarray, T_cw: np.ndarray, part: np.ndarray, normals: np.n
     """How well a camera shows the part's motion to a point tracker: the image area (px) of
     the moving part's surface seen in the first sampled frame, each point counted by how far
     it has travelled (up to ``cap_px``, as a share of it) on the later sampled frames where it
-    is still seen, averaged over them. A
-    point is seen when it faces the camera and no point of the object or the person is in
-    front of it. A small term for the area seen in the first frame breaks ties between views
-    of a part that barely moves.
+    is still seen, averaged over them. A point is seen when it faces the camera and no point
+    of the object or the person is in front of it. A small term for the area seen in the
+    first frame breaks ties between views of a part that barely moves.
 
     part [S, M, 3] / normals [S, M, 3]: the part's area-uniform surface samples (world) at S
     sampled frames, area_m2 its surface area; static [N, 3]: the rest of the object; human
