@@ -150,3 +150,26 @@ def test_view_score_counts_the_moving_surface_a_tracker_sees():
     g2 = np.linspace(-0.6, 0.9, 80)
     wall = np.stack(np.meshgrid(g2, [-0.5], g2, indexing="ij"), -1).reshape(-1, 3)
     assert _view_score(K, T_cw, part, towards, 0.16, wall, nobody, 256) == 0.0
+
+
+def test_person_view_counts_the_body_the_object_hides_and_side_on_views():
+    """A column of body points 3 m in front of the camera: all seen with nothing in front, half
+    seen behind a plate covering its lower half; seen from the back |cos| = 1, side-on 0."""
+    from arthoi.geometry import look_at_T_cw
+    from arthoi.priors.procedural.generator import _person_view
+
+    K = np.array([[200.0, 0, 127.5], [0, 200.0, 127.5], [0, 0, 1]])
+    T_cw = look_at_T_cw(np.array([0.0, -3.0, 0.9]), np.array([0.0, 0.0, 0.9]))
+    z = np.linspace(0.05, 1.75, 35)
+    body = np.stack(np.meshgrid([-0.1, 0.0, 0.1], [0.0], z, indexing="ij"), -1).reshape(1, -1, 3)
+    nothing = np.full((1, 1, 3), 50.0)
+    away = np.array([0.0, 1.0])  # facing away from the camera
+    seen, cos = _person_view(K, T_cw, body, nothing, np.zeros((0, 3)), away, 256)
+    assert seen == 1.0 and cos == pytest.approx(1.0)
+    g = np.linspace(-0.4, 0.4, 60)
+    plate = np.stack(np.meshgrid(g, [-0.5], np.linspace(0.0, 0.9, 60), indexing="ij"),
+                     -1).reshape(1, -1, 3)
+    seen, _ = _person_view(K, T_cw, body, plate, np.zeros((0, 3)), away, 256)
+    assert seen == pytest.approx(0.5, abs=0.06)
+    _, cos = _person_view(K, T_cw, body, nothing, np.zeros((0, 3)), np.array([1.0, 0.0]), 256)
+    assert cos == pytest.approx(0.0, abs=1e-6)

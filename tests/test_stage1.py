@@ -183,6 +183,25 @@ def test_whole_object_moves_ignores_tracks_on_the_outline():
     assert not whole_object_moves(tracks, cl, mask)
 
 
+def test_tracks_on_the_person_are_hidden():
+    """A track is hidden exactly on the frames where it lies within the margin of the
+    person's mask; elsewhere, and with a negative margin, it is unchanged."""
+    from arthoi.perception.tracks import Tracks
+    from arthoi.stage1.segment import hide_behind_person
+
+    T = 3
+    xy = np.array([[[10.0, 10.0], [30.0, 30.0]]] * T, np.float32)
+    hm = np.zeros((T, 40, 40), bool)
+    hm[1, 28:33, 28:33] = True  # the arm over track 1 on frame 1
+    hm[2, 14:20, 10] = True  # 4 px from track 0 on frame 2
+    tracks = Tracks(xy, np.ones((T, 2), bool), np.zeros(2, np.int64), np.ones((T, 2), np.float32))
+    out = hide_behind_person(tracks, hm, 4)
+    assert out.visible.tolist() == [[True, True], [True, False], [False, True]]
+    assert out.confidence[1, 1] == 0.0 and out.confidence[1, 0] == 1.0
+    assert hide_behind_person(tracks, hm, 3).visible[2].tolist() == [True, True]
+    assert hide_behind_person(tracks, hm, -1).visible.all()
+
+
 @pytest.mark.parametrize("kind", ["revolute", "prismatic", "free"])
 def test_exports_load_in_mujoco_and_reproduce_poses(tmp_path, kind):
     import trimesh

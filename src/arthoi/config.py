@@ -437,6 +437,10 @@ class Stage1Config:
     free_static_fraction: float = 0.05
     """When fewer than this fraction of the object's tracks stay static, the whole object
     moves: a free rigid body (no static part to hinge on)."""
+    person_margin_px: int = 4
+    """A track is taken as hidden on the frames where it lies within this many pixels of the
+    person's mask (the person occludes the object there: a tracker window that holds the arm
+    follows the arm, not the part); negative disables."""
     free_interior_px: float = 8.0
     """For that test only tracks at least this far inside the object's outline count: nearer,
     the tracker's window (``tracks.lk_window`` = 15 px, half of it plus a pixel) holds the

@@ -29,7 +29,7 @@ from arthoi.stage1.joint import ArticulationError, Joint, refine_joint, select_j
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
 from arthoi.stage1.motion import FrameMotion, prepare, solve_frames
-from arthoi.stage1.segment import (classify_tracks, moved_frames, part_masks,
+from arthoi.stage1.segment import (classify_tracks, hide_behind_person, moved_frames, part_masks,
                                    part_prompts, part_regions, whole_object_moves)
 
 log = logging.getLogger(__name__)
@@ -215,7 +215,8 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
 
     g = read_gaussians_ply(scene.object_gaussians)
     cam = scene.camera
-    tracks, hm = obs.tracks, obs.human_masks
+    hm = obs.human_masks
+    tracks = hide_behind_person(obs.tracks, hm, c.person_margin_px)
     classes = classify_tracks(tracks, obs.object_mask, hm[0], c)
     n_dyn, n_obj = int(classes.dynamic.sum()), len(classes.object_ids)
     if n_dyn < c.min_dynamic_tracks:

@@ -42,6 +42,27 @@ class TrackClasses:
         return self.object_ids[~self.dynamic]
 
 
+def hide_behind_person(tracks: Tracks, human_masks: np.ndarray, margin_px: int) -> Tracks:
+    """The tracks with ``visible`` cleared on the frames where a point lies on the person's
+    mask, grown by ``margin_px`` (human_masks [T, H, W] bool; negative margin: unchanged).
+    The person occludes the object there; a tracker window that holds the arm follows the arm
+    and its positions are not the object's."""
+    import cv2
+
+    hm = np.asarray(human_masks, bool)
+    if margin_px < 0 or not hm.any():
+        return tracks
+    if margin_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
+        hm = np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in hm])
+    T, H, W = hm.shape
+    c = np.clip(np.round(tracks.xy).astype(int), 0, [W - 1, H - 1])
+    on_person = hm[np.arange(T)[:, None], c[..., 1], c[..., 0]]
+    visible = tracks.visible & ~on_person
+    conf = None if tracks.confidence is None else np.where(visible, tracks.confidence, 0.0)
+    return Tracks(tracks.xy, visible, tracks.query_frame, conf, tracks.source)
+
+
 def classify_tracks(tracks: Tracks, object_mask: np.ndarray, human_mask: np.ndarray | None,
                     config: Stage1Config = Stage1Config()) -> TrackClasses:
     """Split the tracks seeded in frame 0 on the object into dynamic and static (SPEC §3.2.1).

@@ -26,12 +26,15 @@ class Grasp:
         point: [3] where the palm surface should touch (on the handle's outer surface).
         normal: [3] unit direction from the handle towards the palm (palm faces -normal).
         bar_axis: [3] unit direction of the handle bar (the fingers lie across it).
+        wraps: the fingers close around a bar (False: the palm pushes flat on a surface; the
+            solver then holds palm and fingers along it, or the fingertips dig in).
     """
 
     side: str
     point: np.ndarray
     normal: np.ndarray
     bar_axis: np.ndarray
+    wraps: bool = True
 
 
 @dataclass
@@ -283,8 +286,8 @@ def make_drawer(rng) -> ProceduralObject:
     mats = {
         "body": Material("body", tx.wood(rng), 0.6),
         "inner": Material("inner", tx.wood(rng), 0.4),
-        "front": Material("front", tx.wood(rng) if rng.random() < 0.6 else tx.painted(
-            rng, rng.uniform(0.3, 0.9, 3)), 0.5),
+        "front": Material("front", tx.wood(rng) if rng.random() < 0.6 else tx.with_labels(
+            rng, tx.painted(rng, rng.uniform(0.3, 0.9, 3)), n=3), 0.5),
         "handle": Material("handle", tx.brushed_metal(rng), 0.15, 0.45, 0.5),
     }
     tk = 0.018
@@ -371,7 +374,8 @@ def make_box(rng, pull: bool = False) -> ProceduralObject:
             # waist-high box (palms flat on its front face would need the arms below the hips).
             # The grasp point is the palm's centre, half a hand's thickness above the top.
             grasps.append(Grasp(side, np.array([sx * W * 0.3, -min(0.08, D / 5), H + 0.03]),
-                                np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])))
+                                np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]),
+                                wraps=False))
     travel = rng.uniform(0.12, 0.2)  # one push or pull without stepping
     axis = np.array([0.0, 1.0, 0.0]) if pull else np.array([0.0, -1.0, 0.0])
     return ProceduralObject("box", "free", axis, np.array([0.0, -D / 2, H / 2]),

@@ -333,6 +333,9 @@ class MotionSolver:
         self.is_handle = [p.role.startswith("handle") and float(np.min(p.size)) < 0.03
                           for p in obj.primitives + obj.support]
         self.w_orient, self.w_bar, self.w_prior = 2.0, 2.0, 0.2
+        if not all(g.wraps for g in obj.grasps):
+            # A palm pushing flat on a surface: fingers along it, or their tips dig in.
+            self.w_orient, self.w_bar = 100.0, 100.0
         self.lr = 0.03
         self.w_hand = 20000.0
         self.w_hand_collision = 5000.0

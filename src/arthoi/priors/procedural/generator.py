@@ -21,7 +21,8 @@ from arthoi.io import atomic_dir, write_json, write_npy, write_npz
 from arthoi.priors.procedural import textures as tx
 from arthoi.priors.procedural.assets import ProceduralObject, make_object
 from arthoi.priors.procedural.choreography import (
-    MotionSolver, build_rig, choose_placement, hold_untouched, plan_timeline, _hand_targets)
+    MotionSolver, build_rig, choose_placement, hold_untouched, plan_timeline, _hand_targets,
+    _yaw_matrix)
 from arthoi.priors.procedural.primitives import Primitive, merge_meshes, primitive_mesh, sdf_numpy
 from arthoi.priors.procedural.prompt import parse_prompt
 from arthoi.priors.procedural.render import (
@@ -175,16 +176,40 @@ def _view_score(K: np.ndarray, T_cw: np.ndarray, part: np.ndarray, normals: np.n
     return float((area * gain).sum() + 0.05 * (area * seen[0]).sum())
 
 
+def _person_view(K: np.ndarray, T_cw: np.ndarray, human: np.ndarray, part: np.ndarray,
+                 static: np.ndarray, facing: np.ndarray, size: int, cell: int = 5,
+                 tol: float = 0.05) -> tuple[float, float]:
+    """How a pose detector sees the person: the least share, over the sampled frames, of the
+    person's vertices (human [S, H, 3]) that no point of the object (part [S, M, 3] at the
+    same frames, static [N, 3]) hides, and |cos| of the angle between the person's facing
+    direction (facing [2], horizontal, world) and the horizontal ray from the person to the
+    camera (1: seen from the front or the back, 0: side-on)."""
+    huv, hz = _project(K, T_cw, human)
+    puv, pz = _project(K, T_cw, part)
+    occ_static = _project(K, T_cw, static)
+    shares = [float(_visible(huv[s], hz[s], [occ_static, (puv[s], pz[s])], size, cell,
+                             tol).mean()) for s in range(len(human))]
+    eye = -T_cw[:3, :3].T @ T_cw[:3, 3]
+    ray = eye[:2] - human.reshape(-1, 3)[:, :2].mean(0)
+    cos = abs(float(ray @ facing)) / max(float(np.linalg.norm(ray)), 1e-9)
+    return min(shares), cos
+
+
 def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.ndarray,
             part_normals: np.ndarray, part_area: float, static_pts: np.ndarray,
-            human_frames: np.ndarray,
-            side_wall: float, rng: np.random.Generator, candidates: int = 12):
+            human_frames: np.ndarray, facing: np.ndarray,
+            side_wall: float, rng: np.random.Generator, candidates: int = 32,
+            person_min_seen: float = 0.7, person_max_side_deg: float = 70.0):
     """Place a static camera like a person filming: eye height, aimed at the interaction,
-    as close as lets object and person fit the frame with a margin. Of a few random
-    viewpoints in front of the object (20-75 degrees off its front, either side: straight
-    on, the person stands between camera and handle), the one that shows the part's motion
-    best to a tracker is kept (``_view_score``). part_pts / part_normals [S, M, 3] and
-    human_frames [S, H, 3]: sampled frames; static_pts [N, 3]: the object's other parts."""
+    as close as lets object and person fit the frame with a margin. Of random viewpoints in
+    front of the object (20-75 degrees off its front, either side: straight on, the person
+    stands between camera and handle), the one that shows the part's motion best to a
+    tracker is kept (``_view_score``), among those that keep the person in view for a pose
+    detector (``_person_view``): the object hides at most 30 % of the body on every sampled
+    frame and the body is seen within 60 degrees of its front-back axis (side-on, the limbs
+    overlap). If no view does, the one that shows the person best. part_pts / part_normals
+    [S, M, 3] and human_frames [S, H, 3]: sampled frames; static_pts [N, 3]: the object's
+    other parts; facing [2]: the person's horizontal facing direction."""
     fov = np.deg2rad(rng.uniform(52, 62))
     f = size / 2 / np.tan(fov / 2)
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
@@ -192,6 +217,7 @@ def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.
     centre = 0.5 * (pts.min(0) + pts.max(0))
     target = np.array([centre[0], centre[1], float(np.clip(centre[2], 0.7, 1.1))])
     margin = 0.05 * size
+    min_cos = np.cos(np.deg2rad(person_max_side_deg))
     best = None
     for _ in range(candidates):
         az = np.deg2rad(rng.choice([-1.0, 1.0]) * rng.uniform(20, 75))
@@ -206,10 +232,15 @@ def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.
             if (z > 0.3).all() and (uv > margin).all() and (uv < size - margin).all():
                 score = _view_score(K, T_cw, part_pts, part_normals, part_area, static_pts,
                                     human_frames, size)
-                log.debug("camera azimuth %.0f deg, %.1f m: view score %.1f",
-                          np.rad2deg(az), dist, score)
-                if best is None or score > best[0]:
-                    best = (score, T_cw)
+                seen, cos = _person_view(K, T_cw, human_frames, part_pts, static_pts, facing,
+                                         size)
+                ok = seen >= person_min_seen and cos >= min_cos
+                log.debug("camera azimuth %.0f deg, %.1f m: view score %.1f, person seen %.2f, "
+                          "facing cos %.2f%s", np.rad2deg(az), dist, score, seen, cos,
+                          "" if ok else " (person poorly seen)")
+                key = (ok, score if ok else min(seen / person_min_seen, cos / min_cos))
+                if best is None or key > best[0]:
+                    best = (key, T_cw)
                 break
             dist *= 1.05
     if best is None:
@@ -303,9 +334,10 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
             obj.limits = (lo, lo + 0.88 * (hi - lo))
         ta = time.perf_counter()
         result = solver.solve(tl, placement, iters=cfg.ik_iterations)
-        log.info("attempt %d: range %.3f, reach %.2f m, solve %.1f s, palm error max %.3f m",
-                 attempt, obj.limits[1] - obj.limits[0], far, time.perf_counter() - ta,
-                 float(result.palm_error.max()))
+        log.info("attempt %d: range %.3f, reach %.2f m, solve %.1f s, palm error max %.3f m, "
+                 "deepest collision vertex %.3f m", attempt, obj.limits[1] - obj.limits[0], far,
+                 time.perf_counter() - ta, float(result.palm_error.max()),
+                 float(-result.min_sdf.min()))
         with torch.no_grad():
             posed = body.forward(result.params)
         vertices = posed.vertices.numpy().astype(np.float32)
@@ -330,15 +362,19 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
         achieved = abs(float(tl.states[-1] - tl.states[0])) / max(scripted, 1e-9)
         score = max(np.nanmax(np.nan_to_num(driven, nan=0.0)) / cfg.contact_tolerance_m,
                     depth / cfg.penetration_tolerance_m, (1.0 - achieved) / 0.2)
+        log.info("attempt %d: hand %.3f m from the handle while it moves, deepest vertex %.3f m "
+                 "inside, %.0f %% of the scripted motion", attempt,
+                 float(np.nanmax(np.nan_to_num(driven, nan=0.0))), depth, 100 * achieved)
         if best is None or score < best[0]:
             best = (score, tl, result, posed, vertices, driven, depth, obj.limits, touching,
-                    achieved)
+                    achieved, placement)
         if score <= 1.0:
             break
         # Shrink the joint range and try again: the person could not follow the whole arc.
         lo, hi = obj.limits
         obj.limits = (lo, lo + 0.85 * (hi - lo))
-    score, tl, result, posed, vertices, grasp_d, depth, obj.limits, touching, achieved = best
+    (score, tl, result, posed, vertices, grasp_d, depth, obj.limits, touching, achieved,
+     placement) = best
     quality = {"ok": bool(score <= 1.0),
                "achieved_motion_fraction": achieved,
                "max_hand_handle_distance_m": float(np.nanmax(np.nan_to_num(grasp_d, nan=0.0))),
@@ -372,7 +408,8 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
     obj_pts = np.concatenate([obj_pts, part_pts.reshape(-1, 3)])
     human_pts = vertices[:, :: 7].reshape(-1, 3)
     K, T_cw = _camera(cfg.size, obj_pts, human_pts, part_pts, part_n, moving_area, static_pts,
-                      vertices[sampled, :: 3], side_wall, rng)
+                      vertices[sampled, :: 3], _yaw_matrix(placement.yaw)[:2, :2] @ [0.0, -1.0],
+                      side_wall, rng)
     lights, ambient = _lights(rng)
 
     # Render.
@@ -465,7 +502,7 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
             "timeline": {"reach": tl.t_reach, "grasp": tl.t_grasp, "release": tl.t_release,
                          "lets_go": tl.release},
             "grasps": [{"side": g.side, "point": g.point, "normal": g.normal,
-                        "bar_axis": g.bar_axis} for g in obj.grasps],
+                        "bar_axis": g.bar_axis, "wraps": g.wraps} for g in obj.grasps],
             "handle_distance_m": np.nan_to_num(grasp_d, nan=-1.0),
             "quality": quality,
         })

@@ -105,8 +105,9 @@ def plaster(rng: np.random.Generator, size: int = 512) -> np.ndarray:
     return _to_u8(img)
 
 
-def painted(rng: np.random.Generator, color, size: int = 512, strength: float = 0.18) -> np.ndarray:
-    """Painted or plastic panel: a colour with mottling, speckle and faint scratches."""
+def painted(rng: np.random.Generator, color, size: int = 512, strength: float = 0.3) -> np.ndarray:
+    """Painted or plastic panel: a colour with mottling, speckle and faint scratches (the
+    mottling strong enough that a tracker still locks on to a panel seen at a slant)."""
     color = np.asarray(color, np.float32)
     t = 0.6 * fbm(rng, size, base=6) + 0.4 * rng.random((size, size)).astype(np.float32)
     img = _lerp(color * (1 - strength), np.minimum(color * (1 + strength * 0.6), 1), t)
