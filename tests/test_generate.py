@@ -62,10 +62,9 @@ def test_hand_drives_the_part(small_scene):
     assert np.load(small_scene.root / "gt" / "contacts.npy").any()
 
 
-@pytest.mark.xfail(strict=False, reason="known defect, issue 2 open: with the test's short "
-                   "solve (120 iterations) a vertex ends 1.04 cm inside the cabinet (the "
-                   "standard suite's 220-iteration scenes: 0.36-0.90 cm)")
 def test_no_body_vertex_inside_the_object(small_scene):
+    """Every body vertex, not only the solver's collision sample (this scene had one 1.04 cm
+    inside before vertices found deep join the collision set for another polish)."""
     _, depth, _ = contact_and_penetration(small_scene.root)
     assert depth <= 0.01, f"body vertex {depth * 100:.1f} cm inside the object"
 

@@ -343,6 +343,9 @@ class MotionSolver:
         self.w_head = 5.0
         self.repairs, self.repair_iterations, self.repair_threshold = 2, 40, 0.02
         self.polish_iterations = 60
+        # Polish rounds added while a vertex is deeper inside the object than depth_target
+        # (m; None: never; the generator sets its penetration tolerance).
+        self.extra_polish_rounds, self.depth_target = 2, None
         self.free_fraction = 0.5
         self.debug = {}
 
@@ -571,6 +574,20 @@ class MotionSolver:
             step_collide(opt, self.repair_iterations)
         step_collide(torch.optim.Adam([x for k, x in v.items() if k not in idle],
                                       lr=self.lr * 0.3), self.polish_iterations)
+        # The collision set is a sample of the body: a vertex outside it can still end up
+        # inside the object. When one is deeper than depth_target, the vertices deeper than
+        # half of it join the set and the polish runs again.
+        for _ in range(self.extra_polish_rounds if self.depth_target is not None else 0):
+            with torch.no_grad():
+                allv = self.body.forward(self._assemble(v, T)).vertices
+                d = self.sdf(allv, part_poses[:, None]).min(0).values.numpy()
+            collide = cur["ids"][:cur["n_col"]].numpy()
+            deep = np.setdiff1d(np.nonzero(d < -0.5 * self.depth_target)[0], collide)
+            if -d.min() <= self.depth_target or not len(deep):
+                break
+            cur.update(vertex_set(np.unique(np.concatenate([collide, deep]))))
+            step_collide(torch.optim.Adam([x for k, x in v.items() if k not in idle],
+                                          lr=self.lr * 0.3), self.polish_iterations)
 
         err = palm_errors()
         with torch.no_grad():

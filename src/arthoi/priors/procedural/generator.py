@@ -316,6 +316,7 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
 
     t1 = time.perf_counter()
     solver = MotionSolver(body, rig, obj, shape)
+    solver.depth_target = cfg.penetration_tolerance_m
     hand_ids = {s: body.hand_vertex_ids(s) for s in ("left", "right")}
     best = None
     full_range = obj.limits[1] - obj.limits[0]
