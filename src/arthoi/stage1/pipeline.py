@@ -29,8 +29,8 @@ from arthoi.stage1.joint import ArticulationError, Joint, refine_joint, select_j
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
 from arthoi.stage1.motion import FrameMotion, prepare, solve_frames
-from arthoi.stage1.segment import (classify_tracks, hide_behind_person, moved_frames, part_masks,
-                                   part_prompts, part_regions, whole_object_moves)
+from arthoi.stage1.segment import (classify_tracks, hide_behind_person, moved_frames,
+                                   part_masks, part_prompts, part_regions, whole_object_moves)
 
 log = logging.getLogger(__name__)
 

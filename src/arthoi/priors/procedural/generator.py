@@ -206,10 +206,11 @@ def _camera(size: int, obj_pts: np.ndarray, human_pts: np.ndarray, part_pts: np.
     stands between camera and handle), the one that shows the part's motion best to a
     tracker is kept (``_view_score``), among those that keep the person in view for a pose
     detector (``_person_view``): the object hides at most 30 % of the body on every sampled
-    frame and the body is seen within 60 degrees of its front-back axis (side-on, the limbs
-    overlap). If no view does, the one that shows the person best. part_pts / part_normals
-    [S, M, 3] and human_frames [S, H, 3]: sampled frames; static_pts [N, 3]: the object's
-    other parts; facing [2]: the person's horizontal facing direction."""
+    frame and the body is seen within 70 degrees of its front-back axis (side-on, the limbs
+    overlap: MediaPipe missed such persons on the first frames). If no view does, the one
+    that shows the person best. part_pts / part_normals [S, M, 3] and human_frames
+    [S, H, 3]: sampled frames; static_pts [N, 3]: the object's other parts; facing [2]: the
+    person's horizontal facing direction."""
     fov = np.deg2rad(rng.uniform(52, 62))
     f = size / 2 / np.tan(fov / 2)
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
