@@ -445,3 +445,16 @@ def test_import_loads_no_heavy_backends():
             "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_grow_masks_matches_a_disk_of_the_radius():
+    """One pixel grown by r covers exactly the pixels within r of it (OpenCV's ellipse
+    kernel); radius 0 is a copy; leading axes are kept."""
+    from arthoi.perception.masks import grow_masks
+
+    m = np.zeros((2, 21, 21), bool)
+    m[1, 10, 10] = True
+    g = grow_masks(m, 3)
+    assert g.shape == m.shape and not g[0].any()
+    assert g[1, 10, 13] and g[1, 13, 10] and not g[1, 10, 14] and not g[1, 13, 13]
+    assert (grow_masks(m, 0) == m).all()

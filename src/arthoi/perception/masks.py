@@ -44,6 +44,18 @@ class PointSegmenter(Protocol):
                             occluder: np.ndarray | None = None) -> np.ndarray: ...
 
 
+def grow_masks(masks: np.ndarray, radius_px: int) -> np.ndarray:
+    """Masks [..., H, W] bool, each grown by a disk of ``radius_px`` pixels (0: a copy)."""
+    import cv2
+
+    m = np.asarray(masks, bool)
+    if radius_px <= 0:
+        return m.copy()
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1,) * 2)
+    flat = m.reshape(-1, *m.shape[-2:])
+    return np.stack([cv2.dilate(x.astype(np.uint8), k) > 0 for x in flat]).reshape(m.shape)
+
+
 # --------------------------------------------------------------------------- input checks
 
 

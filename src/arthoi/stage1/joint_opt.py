@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from arthoi.perception.masks import grow_masks
 from arthoi.stage1.motion import MotionData, project
 
 
@@ -53,8 +54,6 @@ class HumanCoupling:
     @classmethod
     def build(cls, data: MotionData, motion, part_masks: np.ndarray) -> "HumanCoupling":
         """From the initial motion (``InitialMotion``) and the part masks [T, H, W] bool."""
-        import cv2
-
         joints = torch.as_tensor(motion.joints, dtype=torch.float32)
         hands = torch.as_tensor(hand_centres(motion.joints, list(motion.joint_names)),
                                 dtype=torch.float32)
@@ -62,13 +61,11 @@ class HumanCoupling:
             px = project(data, joints)
             hpx = project(data, hands).numpy()
         T, H, W = part_masks.shape
-        r = data.config.coupling_contact_margin_px
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
+        grown = grow_masks(part_masks, data.config.coupling_contact_margin_px)
         contact = np.zeros((T, 2), bool)
         for t in range(T):
-            m = cv2.dilate(part_masks[t].astype(np.uint8), k) > 0
             c = np.clip(np.round(hpx[t]).astype(int), 0, [W - 1, H - 1])
-            contact[t] = m[c[:, 1], c[:, 0]]
+            contact[t] = grown[t, c[:, 1], c[:, 0]]
         return cls(data, joints, px, hands, torch.as_tensor(contact))
 
     def loss(self, t: int, d: torch.Tensor, R: torch.Tensor, tr: torch.Tensor) -> dict:

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from arthoi.config import Stage1Config
+from arthoi.perception.masks import grow_masks
 from arthoi.scene.format import Camera
 from arthoi.scene.gaussians import Gaussians
 
@@ -132,8 +133,7 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
                if scale < 1 else x[y0:y1, x0:x1] for x in a]
         return np.stack(out)
 
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * config.human_margin_px + 1,) * 2)
-    hum = np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in human_masks])
+    hum = grow_masks(human_masks, config.human_margin_px)
     valid = regions & ~hum
     K = camera.K.copy().astype(np.float64)
     # Pixel centres stay at integer coordinates under the crop and the scaling.

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from arthoi.config import MaskConfig, Stage1Config
+from arthoi.perception.masks import grow_masks
 from arthoi.perception.tracks import Tracks
 
 
@@ -47,14 +48,10 @@ def hide_behind_person(tracks: Tracks, human_masks: np.ndarray, margin_px: int) 
     mask, grown by ``margin_px`` (human_masks [T, H, W] bool; negative margin: unchanged).
     The person occludes the object there; a tracker window that holds the arm follows the arm
     and its positions are not the object's."""
-    import cv2
-
     hm = np.asarray(human_masks, bool)
     if margin_px < 0 or not hm.any():
         return tracks
-    if margin_px > 0:
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
-        hm = np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in hm])
+    hm = grow_masks(hm, margin_px)
     T, H, W = hm.shape
     c = np.clip(np.round(tracks.xy).astype(int), 0, [W - 1, H - 1])
     on_person = hm[np.arange(T)[:, None], c[..., 1], c[..., 0]]
@@ -140,16 +137,12 @@ def part_regions(object_mask: np.ndarray, positives: list[np.ndarray], margin_px
     import cv2
 
     H, W = object_mask.shape
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1))
-    out = np.zeros((len(positives), H, W), bool)
+    hulls = np.zeros((len(positives), H, W), np.uint8)
     for t, p in enumerate(positives):
-        hull = np.zeros((H, W), np.uint8)
         if len(p) >= 3:
             pts = cv2.convexHull(np.round(p).astype(np.int32).reshape(-1, 1, 2))
-            cv2.fillConvexPoly(hull, pts, 1)
-        hull = cv2.dilate(hull, k) > 0
-        out[t] = hull | object_mask
-    return out
+            cv2.fillConvexPoly(hulls[t], pts, 1)
+    return grow_masks(hulls, margin_px) | object_mask
 
 
 def part_masks(frames: np.ndarray, tracks: Tracks, classes: TrackClasses,
