@@ -59,14 +59,15 @@ def plan_timeline(obj: ProceduralObject, action: str, frames: int,
 
 
 def follow_hand(obj: ProceduralObject, tl: Timeline, palms: dict[str, np.ndarray],
-                grid: int = 2001) -> Timeline:
+                grid: int = 2001, reach_tolerance: float = 0.03) -> Timeline:
     """Re-time the joint states so the part goes where the solved hands took it.
 
     The script asks the palm to follow the handle; the solved body only approximately does
     (reach, smoothness, collisions). Here the part follows the hand instead: while the hand
     holds the handle, the state is the one whose grasp point lies closest to the palm(s)
     (palms: side -> [T, 3] world palm centres), kept monotone in the scripted direction; before
-    the hand starts pulling and after it lets go the part stays still. So the part never moves
+    the hand starts pulling, after it lets go and while the palm is farther than
+    reach_tolerance (m) from the handle's path the part stays still. So the part never moves
     without a hand on it and the hand never lags behind the handle.
     """
     start, end = float(tl.states[0]), float(tl.states[-1])
@@ -78,11 +79,15 @@ def follow_hand(obj: ProceduralObject, tl: Timeline, palms: dict[str, np.ndarray
     for g in obj.grasps:
         pt = P[:, :3, :3] @ g.point + P[:, :3, 3]  # [G, 3]
         cost = cost + ((palms[g.side][:, None] - pt[None]) ** 2).sum(-1)  # [T, G]
-    best = s[np.argmin(cost, axis=1)]
+    k = np.argmin(cost, axis=1)
+    best = s[k]
+    # A palm that missed the handle (still reaching, or caught beside it) drives nothing: its
+    # nearest point on the handle's path can lie far along it.
+    near = np.sqrt(cost[np.arange(len(k)), k] / len(obj.grasps)) <= reach_tolerance
     moving = np.abs(tl.states - start) > 1e-6
     first = int(np.argmax(moving)) if moving.any() else len(s)
     states = np.full(len(tl.states), start)
-    hold = tl.contact & (np.arange(len(states)) >= max(first - 1, tl.t_grasp))
+    hold = tl.contact & near & (np.arange(len(states)) >= max(first - 1, tl.t_grasp))
     progress = np.where(hold, (best - start) / (end - start), 0.0)
     progress = np.maximum.accumulate(np.clip(progress, 0.0, 1.0))
     states = start + (end - start) * progress
@@ -420,10 +425,13 @@ class MotionSolver:
                                   dtype=torch.float32)
         reg_w = {name: _REG[name] for name in _FULL}
         active_sides = {g.side for g in self.obj.grasps}
+        # The free arm hangs relaxed, not optimised; only a polish round for vertices still
+        # inside the object frees its shoulder (see below).
         idle = [k for k in v if k.endswith((".L", ".R")) and k[-1] not in
                 {s[0].upper() for s in active_sides} and not k.startswith(("upperleg", "foot",
                                                                              "lowerleg"))]
-        for k in idle:  # the free arm hangs relaxed: not optimised
+        swing = [k for k in idle if k.startswith(("clavicle", "shoulder01", "upperarm01"))]
+        for k in idle:
             v[k] = v[k].detach()
         opt = torch.optim.Adam([x for k, x in v.items() if k not in idle], lr=self.lr)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, iters, eta_min=self.lr * 0.1)
@@ -541,17 +549,14 @@ class MotionSolver:
             state["refresh"] = (it - free_iters) % 8 == 0
             opt.step(closure)
             sched.step()
-        # The part follows the hands as solved (the arc they could reach); targets and part
-        # poses follow, so the polish below sees the motion the video will show.
-        def retime(new_tl: Timeline) -> torch.Tensor:
-            tgt.update({s: tuple(torch.tensor(a, dtype=torch.float32) for a in vals)
-                        for s, vals in _hand_targets(self.obj, new_tl, rest_palm).items()})
-            state["refresh"] = True
-            return torch.tensor(np.stack([self.obj.part_pose(s) for s in new_tl.states]),
-                                dtype=torch.float32)
+        # Repair and polish go on with the main optimiser's moments: a fresh Adam's first steps
+        # are lr-sized on every parameter of every frame whatever its gradient, which kicked
+        # well-solved frames off the handle (the drawer's first attempt: palm 1 -> 15-30 cm).
+        def later_opt() -> torch.optim.Optimizer:
+            for g in opt.param_groups:
+                g["lr"] = self.lr * 0.3
+            return opt
 
-        tl = follow_hand(self.obj, tl, {k: p.numpy() for k, p in palms().items()})
-        part_poses = retime(tl)
         # Repair: frames stuck in a poor local minimum (the hand caught on the wrong side of
         # the moving part) restart from their good neighbours' interpolated pose.
         for _ in range(self.repairs):
@@ -570,10 +575,19 @@ class MotionSolver:
                         b = hi[0] if len(hi) else lo[-1]
                         w = 0.0 if a == b else (t - a) / (b - a)
                         flat[t] = (1 - w) * flat[a] + w * flat[b]
-            opt = torch.optim.Adam([x for k, x in v.items() if k not in idle], lr=self.lr * 0.3)
-            step_collide(opt, self.repair_iterations)
-        step_collide(torch.optim.Adam([x for k, x in v.items() if k not in idle],
-                                      lr=self.lr * 0.3), self.polish_iterations)
+            step_collide(later_opt(), self.repair_iterations)
+        # The part follows the hands as solved (the arc they could reach); targets and part
+        # poses follow, so the polish below sees the motion the video will show.
+        def retime(new_tl: Timeline) -> torch.Tensor:
+            tgt.update({s: tuple(torch.tensor(a, dtype=torch.float32) for a in vals)
+                        for s, vals in _hand_targets(self.obj, new_tl, rest_palm).items()})
+            state["refresh"] = True
+            return torch.tensor(np.stack([self.obj.part_pose(s) for s in new_tl.states]),
+                                dtype=torch.float32)
+
+        tl = follow_hand(self.obj, tl, {k: p.numpy() for k, p in palms().items()})
+        part_poses = retime(tl)
+        step_collide(later_opt(), self.polish_iterations)
         # The collision set is a sample of the body: a vertex outside it can still end up
         # inside the object. When one is deeper than depth_target, the vertices deeper than
         # half of it join the set and the polish runs again.
@@ -586,8 +600,14 @@ class MotionSolver:
             if -d.min() <= self.depth_target or not len(deep):
                 break
             cur.update(vertex_set(np.unique(np.concatenate([collide, deep]))))
-            step_collide(torch.optim.Adam([x for k, x in v.items() if k not in idle],
-                                          lr=self.lr * 0.3), self.polish_iterations)
+            if swing:
+                # The hanging arm may be what a door opens onto (fridge_0: the free forearm
+                # 1.1 cm inside); freed from the start it swung up over the head instead.
+                for k in swing:
+                    v[k].requires_grad_(True)
+                opt.add_param_group({"params": [v[k] for k in swing]})
+                swing = []
+            step_collide(later_opt(), self.polish_iterations)
 
         err = palm_errors()
         with torch.no_grad():
