@@ -173,3 +173,31 @@ def test_person_view_counts_the_body_the_object_hides_and_side_on_views():
     assert seen == pytest.approx(0.5, abs=0.06)
     _, cos = _person_view(K, T_cw, body, nothing, np.zeros((0, 3)), np.array([1.0, 0.0]), 256)
     assert cos == pytest.approx(0.0, abs=1e-6)
+
+
+def test_part_follows_only_a_hand_on_its_path():
+    """follow_hand: palms on the handle's path re-time the part to where they are; a palm
+    that missed the handle (10 cm beside it) does not move it, although a point of the path
+    is nearest to it."""
+    from arthoi.priors.procedural.assets import make_object
+    from arthoi.priors.procedural.choreography import Timeline, follow_hand
+
+    obj = make_object("drawer", "open", np.random.default_rng(0))
+    g = obj.grasps[0]
+    lo, hi = obj.limits
+    T = 12
+    scripted = lo + (hi - lo) * np.clip((np.arange(T) - 3) / 6, 0, 1)
+    contact = np.arange(T) >= 2
+    tl = Timeline(scripted, contact, 0, 2, T - 1, False)
+    # The hands lag the script by one frame: the part follows them, not the script.
+    lag = np.concatenate([[lo], scripted[:-1]])
+    palms = np.stack([obj.part_pose(s)[:3, :3] @ g.point + obj.part_pose(s)[:3, 3] for s in lag])
+    out = follow_hand(obj, tl, {g.side: palms})
+    assert np.allclose(out.states, lag, atol=(hi - lo) / 1000)
+    # Frame 5's palm is 10 cm beside the handle, along the bar: it holds nothing, so the part
+    # keeps frame 4's state there.
+    off = palms.copy()
+    off[5] += 0.10 * g.bar_axis
+    out = follow_hand(obj, tl, {g.side: off})
+    assert abs(out.states[5] - lag[4]) < (hi - lo) / 1000
+    assert np.allclose(out.states[6:], lag[6:], atol=(hi - lo) / 1000)
