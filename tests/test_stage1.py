@@ -158,6 +158,48 @@ def test_joint_type_is_chosen_by_the_tracks(kind):
         select_joint(bad, noisy, g.means[labels], False, np.ones(T, bool))
 
 
+def test_fast_door_is_followed_frame_by_frame():
+    """A door swinging 80 degrees in 8 frames (up to 18 degrees a frame), seen by 60 tracks:
+    the tracks-only per-frame solve follows it on every frame. A zero-velocity smoothness
+    prior weighed against the tracks' mean lags behind, frame after frame (the regression this
+    guards)."""
+    import dataclasses
+
+    from arthoi.geometry import rotation_angle
+    from arthoi.stage1.motion import prepare, smooth_anchor, solve_frames
+
+    g, labels, cam, x, px, poses, s = _door_tracks("revolute", T=12)
+    s = np.radians(80.0) * np.clip((np.arange(12) - 2) / 8, 0, 1) ** 2 * (
+        3 - 2 * np.clip((np.arange(12) - 2) / 8, 0, 1))
+    poses = np.stack([revolute_pose([0, 0, 1.0], [-0.25, 0, 0], a) for a in s])
+    px = np.stack([cam.project(x @ P[:3, :3].T + P[:3, 3])[0] for P in poses])
+    px = px + np.random.default_rng(3).normal(0, 0.2, px.shape)
+    T = len(poses)
+    frames = np.zeros((T, 96, 96, 3), np.uint8)
+    none = np.zeros((T, 96, 96), bool)
+
+    def worst_error_deg(config):
+        data = prepare(g, labels, cam, frames, none, none, ~none, x, px,
+                       np.ones((T, len(x)), bool), np.zeros((0, 2), np.int64), config)
+        fm = solve_frames(data, with_render=False)
+        err = rotation_angle(np.einsum("tji,tjk->tik", fm.poses[:, :3, :3], poses[:, :3, :3]))
+        return np.degrees(err).max()
+
+    # Per-frame noise alone (no smoothness at all): 1.4 degrees here.
+    assert worst_error_deg(Stage1Config()) < 2.5
+    # A zero-velocity prior at lambda_s weighed against the tracks' mean, not their sum.
+    lagging = dataclasses.replace(Stage1Config(), smooth_order=1, w_smooth=0.1 * len(x))
+    assert worst_error_deg(lagging) > 20.0
+    import torch
+    xi = torch.tensor([[0.0] * 6, [1.0] * 6, [3.0] * 6, [9.0] * 6])
+    for order, at3 in ((1, 3.0), (2, 5.0)):  # the previous frame; 3 + (3 - 1)
+        data = prepare(g, labels, cam, frames, none, none, ~none, x, px,
+                       np.ones((T, len(x)), bool), np.zeros((0, 2), np.int64),
+                       dataclasses.replace(Stage1Config(), smooth_order=order))
+        assert torch.allclose(smooth_anchor(data, xi, 3), torch.full((6,), at3))
+        assert torch.allclose(smooth_anchor(data, xi, 1), torch.zeros(6))  # frame 0 alone
+
+
 def test_whole_object_moves_ignores_tracks_on_the_outline():
     from arthoi.perception.tracks import Tracks
     from arthoi.stage1.segment import TrackClasses, whole_object_moves

@@ -503,7 +503,15 @@ class Stage1Config:
     w_tracks: float = 1.0
     """lambda_tr, the dynamic tracks' reprojection."""
     w_smooth: float = 0.1
-    """lambda_s, frame-to-frame change of the motion parameters."""
+    """lambda_s, change of the motion parameters (and of the joint states) between frames.
+    SPEC weighs it against a sum over the visible tracks; L_tr here is their mean, so it is
+    divided by their number (``motion.smooth_weight``). Against the mean it outweighed ~150
+    tracks on a fast door and the first motion lagged it by up to 78 deg (fridge_0; 1.6 deg
+    divided); with a few tracks it still holds the part still."""
+    smooth_order: int = 1
+    """Which change L_s penalises: 1, the first difference xi(t) - xi(t-1) (SPEC's); 2, the
+    second difference, the deviation from the constant-velocity prediction (SPEC's optional
+    term: it follows a fast door as well, but coasts away where few tracks are seen)."""
     use_rendering: bool = True
     """Ablation switch: False drops L_rec."""
     use_binding: bool = True
@@ -609,6 +617,8 @@ class Stage1Config:
                      "joint_render_frames"):
             if getattr(self, name) < 1:
                 raise ArthoiError(f"stage1.{name} must be >= 1, got {getattr(self, name)}")
+        if self.smooth_order not in (1, 2):
+            raise ArthoiError(f"stage1.smooth_order must be 1 or 2, got {self.smooth_order}")
         for name in ("track_iterations", "render_iterations", "joint_iterations",
                      "human_margin_px"):
             if getattr(self, name) < 0:

@@ -25,7 +25,7 @@ from arthoi.config import Stage1Config
 from arthoi.errors import ArthoiError
 from arthoi.geometry import prismatic_pose, revolute_pose
 from arthoi.stage1.motion import (MotionData, _lbfgs, binding_loss, project, render_loss,
-                                  rotvec_to_matrix, track_loss)
+                                  rotvec_to_matrix, smooth_weight, track_loss)
 
 
 class ArticulationError(ArthoiError):
@@ -87,13 +87,17 @@ def _motion_summary(poses: np.ndarray, pts: np.ndarray) -> tuple[float, float, n
     return size, max_rot, travel
 
 
-def fit_revolute(poses: np.ndarray, pts: np.ndarray) -> Joint:
+def fit_revolute(poses: np.ndarray, pts: np.ndarray, axis: np.ndarray | None = None) -> Joint:
+    """A hinge fitted to per-frame poses [T, 4, 4]: its axis the principal direction of
+    their rotation vectors (or the given one), the angles their components along it, the
+    pivot by least squares."""
     from scipy.spatial.transform import Rotation
 
     T = len(poses)
     r = Rotation.from_matrix(poses[:, :3, :3]).as_rotvec()
-    w, V = np.linalg.eigh(r.T @ r)
-    axis = V[:, -1]
+    if axis is None:
+        axis = np.linalg.eigh(r.T @ r)[1][:, -1]
+    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
     theta = r @ axis
     axis, theta = _signed(axis, theta)
     centre = pts.mean(0)
@@ -178,6 +182,14 @@ def track_error_px(data: MotionData, joint: Joint) -> float:
     return float(torch.cat(errs).median()) if errs else float("inf")
 
 
+def _hinge_directions(pts: np.ndarray) -> list[np.ndarray]:
+    """Candidate hinge axes (world, z up): vertical, and the two principal horizontal
+    directions of the part's points pts [M, 3]."""
+    xy = pts[:, :2] - pts[:, :2].mean(0)
+    V = np.linalg.eigh(xy.T @ xy)[1]
+    return [np.array([0.0, 0.0, 1.0])] + [np.array([V[0, k], V[1, k], 0.0]) for k in (1, 0)]
+
+
 def select_joint(data: MotionData, poses: np.ndarray, pts: np.ndarray, whole_object: bool,
                  moved: np.ndarray, config: Stage1Config = Stage1Config()
                  ) -> tuple[Joint, dict]:
@@ -199,11 +211,18 @@ def select_joint(data: MotionData, poses: np.ndarray, pts: np.ndarray, whole_obj
         return choose_joint(poses, pts, whole_object, config)
     size, max_rot, travel = _motion_summary(poses, pts)
     fitted, err = {}, {}
-    for kind, fit in (("revolute", fit_revolute), ("prismatic", fit_prismatic)):
-        j = fit(poses, pts)
+    # A hinge fit from noisy per-frame poses can settle in a poor minimum; it is also started
+    # from the hinges people meet (vertical, and along the part's horizontal extents), and the
+    # start that reprojects the tracks best is kept.
+    starts = [("revolute", fit_revolute(poses, pts))]
+    starts += [("revolute", fit_revolute(poses, pts, a)) for a in _hinge_directions(pts)]
+    starts.append(("prismatic", fit_prismatic(poses, pts)))
+    for kind, j in starts:
         j.residual = _residual(poses, j.poses, pts, size)
-        fitted[kind] = refine_joint(data, j, moved, render=False)
-        err[kind] = track_error_px(data, fitted[kind])
+        j = refine_joint(data, j, moved, render=False)
+        e = track_error_px(data, j)
+        if kind not in err or e < err[kind]:
+            fitted[kind], err[kind] = j, e
     evidence = {
         "revolute_residual": fitted["revolute"].residual,
         "prismatic_residual": fitted["prismatic"].residual,
@@ -211,7 +230,10 @@ def select_joint(data: MotionData, poses: np.ndarray, pts: np.ndarray, whole_obj
         "max_rotation_deg": max_rot, "max_travel_m": float(travel.max()),
         "part_size_m": size, "whole_object_moves": False,
     }
-    turns = max_rot >= config.prismatic_max_rotation_deg
+    # Tied, the hinge wins only if the part turns, per frame and as the fitted hinge (a hinge
+    # with a far pivot and small angles imitates a slide).
+    hinge_turn = float(np.degrees(np.abs(fitted["revolute"].states).max()))
+    turns = min(max_rot, hinge_turn) >= config.prismatic_max_rotation_deg
     if err["revolute"] + config.revolute_margin_px <= err["prismatic"]:
         kind = "revolute"
         evidence["reason"] = (f"a hinge reprojects the tracks better ({err['revolute']:.2f} "
@@ -247,6 +269,12 @@ def _joint_poses(kind: str, u: torch.Tensor, p: torch.Tensor, s: torch.Tensor):
     return R, t
 
 
+def _state_smoothness(s: torch.Tensor, sigma: float, order: int) -> torch.Tensor:
+    """L_s on the joint states s [T]: mean squared first or second difference over sigma."""
+    d = torch.diff(s, n=order if len(s) > order else 1)
+    return (d / sigma).pow(2).mean()
+
+
 def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=None,
                  coupled: np.ndarray | None = None, render: bool = True) -> Joint:
     """Re-optimise the joint's own parameters (axis, pivot, one state per frame; state 0 held
@@ -262,6 +290,7 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
     p = torch.tensor(joint.pivot, dtype=torch.float32, requires_grad=True)
     s_free = torch.tensor(joint.states[1:], dtype=torch.float32, requires_grad=True)
     sigma = c.smooth_sigma_rad if joint.type == "revolute" else c.smooth_sigma_m
+    w_smooth = smooth_weight(data)
     moved_ids = np.nonzero(moved)[0]
     if c.use_tracking and c.joint_track_iterations:
         # Render-free first: the tracks of every frame at once constrain the joint's few
@@ -269,7 +298,7 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
         def track_objective(v):
             uu, pp, ss = v[:3], v[3:6], torch.cat([torch.zeros(1), v[6:]])
             R, tr = _joint_poses(joint.type, uu, pp, ss)
-            loss = c.w_smooth * ((ss[1:] - ss[:-1]) / sigma).pow(2).mean()
+            loss = w_smooth * _state_smoothness(ss, sigma, c.smooth_order)
             loss = loss + c.w_tracks * sum(track_loss(data, t, R[t], tr[t])
                                            for t in range(1, T)) / (T - 1)
             if c.use_binding and c.w_binding > 0 and len(data.pairs):
@@ -295,7 +324,7 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
         opt.zero_grad()
         s = torch.cat([torch.zeros(1), s_free])
         R, tr = _joint_poses(joint.type, u, p, s)
-        loss = c.w_smooth * ((s[1:] - s[:-1]) / sigma).pow(2).mean()
+        loss = w_smooth * _state_smoothness(s, sigma, c.smooth_order)
         if c.use_tracking and c.w_tracks > 0:
             loss = loss + c.w_tracks * sum(track_loss(data, t, R[t], tr[t])
                                            for t in range(1, T)) / (T - 1)

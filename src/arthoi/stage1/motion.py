@@ -16,7 +16,8 @@ with Adam and the rasteriser. Every term is a mean of squared residuals over its
 - L_tr: Cauchy-robust reprojection error of the dynamic tracks' 3D points (lifted from frame 0's
   rendered depth) against their tracked pixels, visible frames only;
 - L_a: change of length of the bound (moving, static) pairs;
-- L_s: change of xi from the previous frame.
+- L_s: change of xi from the previous frame, or from the constant-velocity prediction
+  (``stage1.smooth_order``).
 """
 
 from __future__ import annotations
@@ -227,9 +228,10 @@ def binding_loss(data: MotionData, R: torch.Tensor, tr: torch.Tensor) -> torch.T
     return (((mi - sj).norm(dim=-1) - data.rest) / data.config.binding_sigma_m).pow(2).mean()
 
 
-def smooth_loss(data: MotionData, xi: torch.Tensor, xi_prev: torch.Tensor) -> torch.Tensor:
+def smooth_loss(data: MotionData, xi: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+    """L_s: change of xi [6] from ``anchor`` [6] (see :func:`smooth_anchor`)."""
     c = data.config
-    d = xi - xi_prev
+    d = xi - anchor
     return (d[..., :3] / c.smooth_sigma_rad).pow(2).sum(-1).mean() + \
         (d[..., 3:] / c.smooth_sigma_m).pow(2).sum(-1).mean()
 
@@ -247,13 +249,36 @@ def render_loss(data: MotionData, t: int, R: torch.Tensor, tr: torch.Tensor) -> 
     return l_rgb + l_sil
 
 
-def frame_loss(data: MotionData, t: int, xi: torch.Tensor, xi_prev: torch.Tensor,
+def smooth_weight(data: MotionData, t: int | None = None) -> float:
+    """lambda_s as weighed against L_tr: SPEC's L_tr sums over the visible tracks, ours is their
+    mean, so lambda_s is divided by their number (at frame t; None: the mean over frames >= 1).
+    With none (or tracking off), lambda_s weighs against the other terms alone."""
+    c = data.config
+    if not (c.use_tracking and c.w_tracks > 0):
+        return c.w_smooth
+    vis = data.track_vis[t] if t is not None else data.track_vis[1:]
+    n = float(vis.sum()) / (1 if t is not None else max(len(vis), 1))
+    return c.w_smooth / max(n, 1.0)
+
+
+def smooth_anchor(data: MotionData, xi: torch.Tensor, t: int) -> torch.Tensor:
+    """What L_s at frame t >= 1 pulls towards, from the solved frames xi [T, D] before t: the
+    previous frame (``smooth_order`` 1) or the constant-velocity prediction from the two
+    before (2; frame 1 has only frame 0)."""
+    prev = xi[t - 1]
+    if data.config.smooth_order == 2 and t >= 2:
+        return prev + (prev - xi[t - 2])
+    return prev.clone()
+
+
+def frame_loss(data: MotionData, t: int, xi: torch.Tensor, anchor: torch.Tensor,
                with_render: bool, coupling=None) -> tuple[torch.Tensor, dict[str, float]]:
     """The per-frame objective at frame t for parameters xi [6] (plus ``coupling.dim``
-    parameters of a coupled model, see :mod:`arthoi.stage1.joint_opt`)."""
+    parameters of a coupled model, see :mod:`arthoi.stage1.joint_opt`); ``anchor`` [6+]:
+    the smoothness term's reference (:func:`smooth_anchor`)."""
     c = data.config
     extra, xi = xi[6:], xi[:6]
-    xi_prev = xi_prev[:6]
+    anchor = anchor[:6]
     R, tr = pose_matrices(xi, data.centre)
     terms = {}
     if coupling is not None:
@@ -262,7 +287,7 @@ def frame_loss(data: MotionData, t: int, xi: torch.Tensor, xi_prev: torch.Tensor
         terms["tracks"] = c.w_tracks * track_loss(data, t, R, tr)
     if c.use_binding and c.w_binding > 0:
         terms["binding"] = c.w_binding * binding_loss(data, R, tr)
-    terms["smooth"] = c.w_smooth * smooth_loss(data, xi, xi_prev)
+    terms["smooth"] = smooth_weight(data, t) * smooth_loss(data, xi, anchor)
     if with_render and c.use_rendering and c.w_rec > 0:
         terms["render"] = c.w_rec * render_loss(data, t, R, tr)
     total = sum(terms.values())
@@ -324,13 +349,14 @@ def solve_frames(data: MotionData, with_render: bool = True,
     for t in range(1, T):
         prev = xi[t - 1]
         guess = prev + (prev - xi[t - 2]) if t >= 2 else prev.clone()
+        anchor = smooth_anchor(data, xi, t)
         if init is not None:
             guess = prev.clone()
             guess[:6] = torch.as_tensor(xi_from_pose(init[t], data.centre.double().numpy()),
                                         dtype=torch.float32)
         x = guess
         if c.track_iterations:
-            x = _lbfgs(lambda p: frame_loss(data, t, p, prev, False, coupling)[0], x,
+            x = _lbfgs(lambda p: frame_loss(data, t, p, anchor, False, coupling)[0], x,
                        c.track_iterations)
         rendered = with_render and (render_frames is None or bool(render_frames[t]))
         if rendered and c.use_rendering and c.render_iterations:
@@ -338,12 +364,12 @@ def solve_frames(data: MotionData, with_render: bool = True,
             opt = torch.optim.Adam([x], lr=c.render_lr)
             for _ in range(c.render_iterations):
                 opt.zero_grad()
-                loss, _ = frame_loss(data, t, x, prev, True, coupling)
+                loss, _ = frame_loss(data, t, x, anchor, True, coupling)
                 loss.backward()
                 opt.step()
             x = x.detach()
         with torch.no_grad():
-            _, tm = frame_loss(data, t, x, prev, rendered, coupling)
+            _, tm = frame_loss(data, t, x, anchor, rendered, coupling)
         xi[t] = x
         terms.append(tm)
     R, tr = pose_matrices(xi[:, :6], data.centre)
