@@ -261,14 +261,17 @@ def smooth_weight(data: MotionData, t: int | None = None) -> float:
     return c.w_smooth / max(n, 1.0)
 
 
+def _extrapolate(xi: torch.Tensor, t: int) -> torch.Tensor:
+    """Frame t >= 1 predicted at constant velocity from the solved frames xi [T, D] before it
+    (frame 1 has only frame 0: its copy)."""
+    prev = xi[t - 1]
+    return prev + (prev - xi[t - 2]) if t >= 2 else prev.clone()
+
+
 def smooth_anchor(data: MotionData, xi: torch.Tensor, t: int) -> torch.Tensor:
     """What L_s at frame t >= 1 pulls towards, from the solved frames xi [T, D] before t: the
-    previous frame (``smooth_order`` 1) or the constant-velocity prediction from the two
-    before (2; frame 1 has only frame 0)."""
-    prev = xi[t - 1]
-    if data.config.smooth_order == 2 and t >= 2:
-        return prev + (prev - xi[t - 2])
-    return prev.clone()
+    previous frame (``smooth_order`` 1) or the constant-velocity prediction (2)."""
+    return _extrapolate(xi, t) if data.config.smooth_order == 2 else xi[t - 1].clone()
 
 
 def frame_loss(data: MotionData, t: int, xi: torch.Tensor, anchor: torch.Tensor,
@@ -348,7 +351,7 @@ def solve_frames(data: MotionData, with_render: bool = True,
     terms: list[dict[str, float]] = [{}]
     for t in range(1, T):
         prev = xi[t - 1]
-        guess = prev + (prev - xi[t - 2]) if t >= 2 else prev.clone()
+        guess = _extrapolate(xi, t)
         anchor = smooth_anchor(data, xi, t)
         if init is not None:
             guess = prev.clone()
