@@ -200,6 +200,105 @@ def test_fast_door_is_followed_frame_by_frame():
         assert torch.allclose(smooth_anchor(data, xi, 1), torch.zeros(6))  # frame 0 alone
 
 
+def test_moved_frames_hold_while_the_part_is_hidden():
+    """The part has moved on every frame after it did, including those where the person
+    hides all of its tracks; frames before it moved have not."""
+    from arthoi.perception.tracks import Tracks
+    from arthoi.stage1.segment import TrackClasses, moved_frames
+
+    T, n = 10, 8
+    shift = np.array([0, 0, 0, 0.5, 6, 10, 10, 10, 10, 10], np.float32)
+    xy = np.zeros((T, n, 2), np.float32)
+    xy[..., 0] = 20 + np.arange(n)[None] * 3 + shift[:, None]
+    vis = np.ones((T, n), bool)
+    vis[5:8] = False  # all hidden on frames 5-7
+    cl = TrackClasses(np.arange(n), np.ones(n, bool), np.full(n, 10, np.float32), 5.0)
+    moved = moved_frames(Tracks(xy, vis, np.zeros(n, np.int64)), cl, Stage1Config())
+    assert moved.tolist() == [False, False, False, False, True, True, True, True, True, True]
+
+
+def _rendered_door_clip(T: int = 6):
+    """Frames of the test door rendered at its true poses over a textured background, with
+    the region where the object can be; the door swings to 60 degrees."""
+    import torch
+
+    from arthoi.stage1.motion import pose_matrices, prepare, render, xi_from_pose
+
+    g, labels, cam, x, _, _, _ = _door_tracks("revolute", T=T)
+    poses = np.stack([revolute_pose([0, 0, 1.0], [-0.25, 0, 0], a)
+                      for a in np.radians(np.linspace(0, 60, T))])
+    H = W = 96
+    zeros = np.zeros((T, H, W), bool)
+    blank = prepare(g, labels, cam, np.zeros((T, H, W, 3), np.uint8), zeros, zeros, ~zeros,
+                    x, np.zeros((T, len(x), 2)), np.zeros((T, len(x)), bool),
+                    np.zeros((0, 2), np.int64))
+    rng = np.random.default_rng(5)
+    bg = rng.uniform(0.2, 0.8, (H, W, 3)).astype(np.float32)
+    frames, covered = [], []
+    for P in poses:
+        xi = torch.tensor(xi_from_pose(P, blank.centre.double().numpy()), dtype=torch.float32)
+        with torch.no_grad():
+            rgb, alpha, _, _ = render(blank, *pose_matrices(xi, blank.centre))
+        img = rgb.numpy() + (1 - alpha.numpy()[..., None]) * bg
+        frames.append(np.clip(np.round(img * 255), 0, 255).astype(np.uint8))
+        covered.append(alpha.numpy() > 0.01)
+    import cv2
+    region = np.stack([cv2.dilate(c.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+                       for c in covered])
+    return g, labels, cam, x, poses, np.stack(frames), region
+
+
+def test_render_loss_finds_the_part_where_the_video_shows_it():
+    """No track is seen and the part masks were never prompted: composited over the
+    background, the colour term alone prefers the true pose of the door to the pose it had a
+    frame before, while the rendered object's own pixels alone cannot tell them apart as
+    well. A part mask that contradicts the labels on frame 0 is not used."""
+    import dataclasses
+
+    import torch
+
+    from arthoi.stage1.motion import mask_agreement, prepare, render_loss, xi_from_pose
+    from arthoi.stage1.motion import pose_matrices
+
+    g, labels, cam, x, poses, frames, region = _rendered_door_clip()
+    T = len(poses)
+    zeros = np.zeros(region.shape, bool)
+
+    def loss_ratio(background):
+        cfg = dataclasses.replace(Stage1Config(), render_background=background)
+        data = prepare(g, labels, cam, frames, zeros, zeros, region, x,
+                       np.zeros((T, len(x), 2)), np.zeros((T, len(x)), bool),
+                       np.zeros((0, 2), np.int64), cfg, mask_frames=np.zeros(T, bool))
+        c = data.centre.double().numpy()
+
+        def loss(t, P):
+            xi = torch.tensor(xi_from_pose(P, c), dtype=torch.float32)
+            with torch.no_grad():
+                return float(render_loss(data, t, *pose_matrices(xi, data.centre)))
+        return [loss(t, poses[t - 1]) / loss(t, poses[t]) for t in range(2, T)], data
+
+    with_bg, data = loss_ratio(True)
+    without, _ = loss_ratio(False)
+    assert min(with_bg) > 1.5  # the true pose costs well under the previous one
+    assert min(with_bg) > max(without)
+    # An empty mask on frame 0 disagrees with the labelled door there: no silhouette term.
+    assert mask_agreement(data) == 0.0 and not data.silhouette_frames.any()
+
+
+def test_background_is_the_median_where_nothing_covers_it():
+    from arthoi.stage1.motion import _background
+
+    T = 5
+    frames = np.zeros((T, 4, 4, 3), np.uint8)
+    frames[:] = (np.arange(T) * 10)[:, None, None, None]
+    covered = np.zeros((T, 4, 4), bool)
+    covered[:, 0, 0] = True  # always covered: never seen
+    covered[3:, 1, 1] = True  # seen on frames 0-2 only
+    bg, known = _background(frames, covered)
+    assert not known[0, 0] and known[1, 1] and known.sum() == 15
+    assert bg[1, 1, 0] == 10 and bg[2, 2, 0] == 20  # medians of (0, 10, 20) and 0..40
+
+
 def test_whole_object_moves_ignores_tracks_on_the_outline():
     from arthoi.perception.tracks import Tracks
     from arthoi.stage1.segment import TrackClasses, whole_object_moves

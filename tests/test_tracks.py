@@ -122,6 +122,73 @@ def test_occlusion_marked_and_recovered():
     assert tracks.visible[:, far].all() and epe[:, far].max() < 0.3
 
 
+def _shadow_clip(T: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """A texture drifting down-right by (0.3, 0.2) px/frame under a soft shadow (70 % darker,
+    a 3 px wide edge) whose edge sweeps left to right across the frame, as a person's does
+    over the object. Returns frames and the truth offset per frame [T, 2]."""
+    tex = _texture(2, size=H + 32)
+    x = np.arange(W, dtype=np.float32)
+    frames, shift = [], np.array([0.3, 0.2]) * np.arange(T)[:, None]
+    for t in range(T):
+        img = cv2.warpAffine(tex, np.float32([[1, 0, shift[t, 0] - 16], [0, 1, shift[t, 1] - 16]]),
+                             (W, H), flags=cv2.INTER_CUBIC)
+        edge = 10 + 5 * t
+        shade = 1.0 - 0.7 / (1.0 + np.exp(-(edge - x) / 3.0))  # dark left of the edge
+        frames.append(_rgb(img * shade[None]))
+    return np.stack(frames), shift
+
+
+def test_a_soft_shadow_sweeping_over_the_surface_keeps_the_tracks():
+    frames, shift = _shadow_clip()
+    ys, xs = np.mgrid[12:84:6, 12:84:6]
+    q0 = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    queries = np.concatenate([np.zeros((len(q0), 1)), q0], 1)
+    truth = q0[None] + shift[:, None]
+    kept = {}
+    for invariant in (True, False):
+        cfg = TrackConfig(reseed_every=0, shading_invariant=invariant)
+        tracks = track_points(frames, queries, config=cfg)
+        epe = np.linalg.norm(tracks.xy - truth, axis=-1)
+        kept[invariant] = tracks.visible.mean()
+        if invariant:
+            assert tracks.visible.mean() > 0.97
+            assert np.median(epe[tracks.visible]) < 0.15 and epe[tracks.visible].max() < 1.0
+    # Grey levels with only a gain and bias lose points under the shadow's edge.
+    assert kept[False] < kept[True] - 0.05
+
+
+def test_planar_ncc_map_against_its_definition():
+    from arthoi.perception.tracks import _ncc_map
+
+    rng = np.random.default_rng(3)
+    region = cv2.GaussianBlur(rng.uniform(0, 255, (25, 25)).astype(np.float32), (0, 0), 1.2)
+    templ = region[7:18, 9:20].copy()
+    k = templ.shape[0]
+    yy, xx = np.mgrid[:k, :k].astype(np.float64)
+    B = np.stack([np.ones(k * k), xx.ravel(), yy.ravel()], 1)
+
+    def plane_free(p):
+        p = p.ravel().astype(np.float64)
+        return p - B @ np.linalg.lstsq(B, p, rcond=None)[0]
+
+    fast = _ncc_map(region, templ, planar=True)
+    tp = plane_free(templ)
+    slow = np.zeros_like(fast)
+    for i in range(fast.shape[0]):
+        for j in range(fast.shape[1]):
+            rp = plane_free(region[i:i + k, j:j + k])
+            slow[i, j] = tp @ rp / np.sqrt((tp @ tp) * (rp @ rp))
+    np.testing.assert_allclose(fast, slow, atol=1e-4)
+    # A shading ramp over the region leaves the match where it was, with NCC 1.
+    ramp = region * (0.5 + 0.02 * np.arange(25, dtype=np.float32))[None]
+    shaded = _ncc_map(np.log(ramp + 16), np.log(templ + 16), planar=True)
+    i, j = np.unravel_index(np.nanargmax(shaded), shaded.shape)
+    assert (i, j) == (7, 9) and shaded[i, j] > 0.99
+    # Without the plane it is the mean-removed NCC of OpenCV.
+    np.testing.assert_allclose(_ncc_map(region, templ, planar=False),
+                               cv2.matchTemplate(region, templ, cv2.TM_CCOEFF_NORMED), atol=1e-6)
+
+
 def test_grid_seeds_follow_the_mask(moving_clip):
     frames, motion = moving_clip
     mask = np.zeros((H, W), bool)

@@ -71,6 +71,14 @@ class TrackConfig:
     be followed or verified."""
     smooth_sigma: float = 1.0
     """Gaussian blur (px) of the grey images before template refinement (stable gradients)."""
+    shading_invariant: bool = True
+    """Match templates in log intensity with a planar shading term removed from every patch,
+    and predict with Lucas–Kanade on the log image's band-pass: a soft shadow (the person's,
+    moving over the object) multiplies the image by a smooth factor, which becomes an additive
+    plane in log intensity. Off: grey levels with gain and bias only."""
+    shading_sigma: float = 4.0
+    """Gaussian (px) whose blur of the log image is subtracted for the Lucas–Kanade and dense
+    flow predictors when ``shading_invariant`` (the shading they ignore)."""
     lk_window: int = 15
     """Side (px, odd) of the frame-to-frame pyramidal Lucas–Kanade window."""
     lk_levels: int = 3
@@ -155,6 +163,8 @@ class TrackConfig:
             raise ArthoiError(f"tracks.lk_window must be odd and >= 5, got {self.lk_window}")
         if not 0 <= self.lk_levels <= 6:
             raise ArthoiError(f"tracks.lk_levels must be in 0..6, got {self.lk_levels}")
+        if self.shading_sigma <= 0:
+            raise ArthoiError(f"tracks.shading_sigma must be > 0 px, got {self.shading_sigma}")
         if self.template_radius < 2:
             raise ArthoiError(f"tracks.template_radius must be >= 2, got {self.template_radius}")
         if not 1 <= self.centre_radius <= self.template_radius:
@@ -434,7 +444,7 @@ class Stage1Config:
     displacement count as frames where the part has moved (dense masks are made there)."""
     min_dynamic_tracks: int = 6
     """Fewer dynamic tracks than this: the video shows no motion of the object (an error)."""
-    free_static_fraction: float = 0.05
+    free_static_fraction: float = 0.15
     """When fewer than this fraction of the object's tracks stay static, the whole object
     moves: a free rigid body (no static part to hinge on)."""
     person_margin_px: int = 4
@@ -565,6 +575,17 @@ class Stage1Config:
     """The rendering loss is evaluated on the object's crop at most this many pixels wide."""
     human_margin_px: int = 2
     """Human mask dilation (pixels) excluded from the rendering loss."""
+    silhouette_agreement_min: float = 0.5
+    """The part masks enter the silhouette term only when frame 0's mask, where the part is
+    known to be at rest, overlaps the labelled part's rendering there by at least this IoU
+    (below it the masks contradict the labels, e.g. prompted by a handful of tracks, and
+    only colour is compared)."""
+    render_background: bool = True
+    """Composite the rendered object over the background (each pixel's median over the frames
+    where neither the object nor the person can be there) for the colour term, compared on
+    every crop pixel off the person where that background was seen: a part rendered in the
+    wrong place then costs where the video shows it. Off: only the rendered object's pixels
+    inside the part's region are compared."""
 
     # Joint fit (SPEC §3.2.6).
     prismatic_max_rotation_deg: float = 4.0
@@ -603,6 +624,8 @@ class Stage1Config:
                      "binding_radius", "moving_state_frac", "max_joint_residual"):
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage1.{name} must be in (0, 1), got {getattr(self, name)}")
+        if not 0 <= self.silhouette_agreement_min <= 1:
+            raise ArthoiError("stage1.silhouette_agreement_min must be in [0, 1]")
         for name in ("visibility_tolerance_m", "track_sigma", "track_robust", "rgb_sigma",
                      "coupling_prior_sigma_m", "coupling_contact_sigma_m",
                      "silhouette_sigma", "binding_sigma_m", "smooth_sigma_rad",

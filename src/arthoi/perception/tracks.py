@@ -325,7 +325,7 @@ def track_points(frames: np.ndarray, queries: np.ndarray | None = None,
     step = int(grid_step or cfg.grid_step)
     if step < 1:
         raise ShapeError("grid_step", ">= 1", (step,))
-    images = _Images.from_frames(frames, cfg.smooth_sigma)
+    images = _Images.from_frames(frames, cfg)
     tracker = _Tracker(images, cfg)
 
     if queries is None:
@@ -373,21 +373,37 @@ def _grid_points(H: int, W: int, step: int, margin: int, mask: np.ndarray | None
     return pts.astype(np.float64)
 
 
+# Log intensity scaled to keep the slope of grey levels at mid-grey (128): texture and
+# thresholds keep their units there, and a multiplicative shadow becomes additive.
+_LOG_OFFSET = 16.0
+_LOG_GAIN = 128.0 + _LOG_OFFSET
+
+
 @dataclass
 class _Images:
     gray: np.ndarray
-    """[T, H, W] uint8, for the pyramidal LK."""
+    """[T, H, W] uint8, for the pyramidal LK and the dense flow: grey levels, or with
+    ``shading_invariant`` the log image's band-pass around 128."""
     smooth: np.ndarray
-    """[T, H, W] float32 blurred grey levels, for templates and refinement."""
+    """[T, H, W] float32 blurred grey levels (or log intensity), for templates and
+    refinement."""
+    shading_invariant: bool = False
+    """Whether patches are compared with a planar shading term removed."""
 
     @classmethod
-    def from_frames(cls, frames: np.ndarray, sigma: float) -> _Images:
+    def from_frames(cls, frames: np.ndarray, cfg: TrackConfig) -> _Images:
         import cv2
 
         gray = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames])
-        smooth = np.stack([cv2.GaussianBlur(g.astype(np.float32), (0, 0), sigma)
-                           if sigma > 0 else g.astype(np.float32) for g in gray])
-        return cls(gray, smooth)
+        level = gray.astype(np.float32)
+        if cfg.shading_invariant:
+            level = (_LOG_GAIN * np.log(level + _LOG_OFFSET)).astype(np.float32)
+            shade = np.stack([cv2.GaussianBlur(g, (0, 0), cfg.shading_sigma) for g in level])
+            gray = np.clip(np.round(128.0 + level - shade), 0, 255).astype(np.uint8)
+        sigma = cfg.smooth_sigma
+        smooth = np.stack([cv2.GaussianBlur(g, (0, 0), sigma) if sigma > 0 else g
+                           for g in level])
+        return cls(gray, smooth, cfg.shading_invariant)
 
 
 def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -410,12 +426,52 @@ def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return out.reshape(-1)[: flat.shape[0]].reshape(shape)
 
 
-def _normalise(patch: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-mean, unit-variance patches [n, P] under weights w [P] (sum 1); returns (patch, std)."""
+def _normalise(patch: np.ndarray, w: np.ndarray,
+               residual: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-mean, unit-variance patches [n, P] under weights w [P] (sum 1); returns (patch, std).
+    With ``residual`` [P, P] (:func:`_shading_residual`) the patch's weighted least-squares
+    shading term is removed instead of its mean."""
     w = w.astype(patch.dtype, copy=False)
-    centred = patch - (patch @ w)[:, None]
+    if residual is None:
+        centred = patch - (patch @ w)[:, None]
+    else:
+        centred = patch @ residual.T.astype(patch.dtype, copy=False)
     std = np.sqrt(np.square(centred) @ w) + 1e-6
     return centred / std[:, None], std
+
+
+def _shading_residual(offsets: np.ndarray, w: np.ndarray, planar: bool) -> np.ndarray:
+    """[P, P] matrix R: R p is patch p [P] less its weighted (w [P]) least-squares fit by a
+    constant, or with ``planar`` by a plane a + b x + c y over the template offsets [P, 2]."""
+    B = np.ones((1, len(w)))
+    if planar:
+        B = np.concatenate([B, offsets.T / max(float(np.abs(offsets).max()), 1.0)])
+    BW = B * w
+    return np.eye(len(w)) - B.T @ np.linalg.solve(BW @ B.T, BW)
+
+
+def _ncc_map(region: np.ndarray, templ: np.ndarray, planar: bool) -> np.ndarray:
+    """Normalised cross-correlation of templ [k, k] at every position of region [R, R]
+    ([R-k+1, R-k+1]; NaN where the region is flat), comparing the two after removing their
+    mean (``cv2.TM_CCOEFF_NORMED``) or, with ``planar``, their least-squares plane."""
+    import cv2
+
+    if not planar:
+        return cv2.matchTemplate(region, templ, cv2.TM_CCOEFF_NORMED)
+    k = templ.shape[0]
+    ramp = np.arange(k, dtype=np.float32) - (k - 1) / 2
+    basis = [np.ones((k, k), np.float32), np.tile(ramp, (k, 1)), np.tile(ramp[:, None], (1, k))]
+    t = templ.astype(np.float32)
+    # The basis is orthogonal on a square window: each term's coefficient is its own projection.
+    for b in basis:
+        t = t - b * float((t * b).sum() / (b * b).sum())
+    num = cv2.matchTemplate(region, t, cv2.TM_CCORR)
+    energy = cv2.matchTemplate(np.square(region), basis[0], cv2.TM_CCORR)
+    for b in basis:
+        energy -= np.square(cv2.matchTemplate(region, b, cv2.TM_CCORR)) / float((b * b).sum())
+    denom = np.sqrt(np.maximum(energy, 0.0) * float((t * t).sum()))
+    with np.errstate(all="ignore"):
+        return np.where(denom > 1e-3, num / denom, np.nan)
 
 
 _TEMPLATE_FIELDS = ("patch", "sd", "hinv", "hinv_shift", "prior", "texture")
@@ -432,6 +488,8 @@ class _Templates:
     """[P] Gaussian window, sums to 1."""
     damping: float
     shape_prior: float
+    residual: np.ndarray
+    """[P, P] what of a patch is compared (:func:`_shading_residual`)."""
     patch: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     """[N, P] normalised template."""
     sd: np.ndarray = field(default_factory=lambda: np.zeros((0, 6, 0), np.float32))
@@ -447,11 +505,13 @@ class _Templates:
     """[N] RMS grey-level gradient in the patch's weakest direction (grey levels / px)."""
 
     @classmethod
-    def empty(cls, radius: int, damping: float, shape_prior: float) -> _Templates:
+    def empty(cls, radius: int, damping: float, shape_prior: float,
+              planar: bool) -> _Templates:
         oy, ox = np.mgrid[-radius:radius + 1, -radius:radius + 1]
         offsets = np.stack([ox.ravel(), oy.ravel()], 1).astype(np.float64)
         w = np.exp(-(offsets ** 2).sum(1) / (2 * (0.55 * radius) ** 2))
-        return cls(offsets, w / w.sum(), damping, shape_prior)
+        w = w / w.sum()
+        return cls(offsets, w, damping, shape_prior, _shading_residual(offsets, w, planar))
 
     def centre_weights(self, radius: int) -> np.ndarray:
         """[P] uniform weights (sum 1) on the template's central (2·radius+1)² pixels."""
@@ -470,10 +530,12 @@ class _Templates:
         w = self.weights
         sxx, syy, sxy = (gx * gx) @ w, (gy * gy) @ w, (gx * gy) @ w
         lam_min = 0.5 * (sxx + syy) - np.sqrt(0.25 * (sxx - syy) ** 2 + sxy ** 2)
-        patch, std = _normalise(inner, w)
+        patch, std = _normalise(inner, w, self.residual)
         gx, gy = gx / std[:, None], gy / std[:, None]
         ux, uy = self.offsets[:, 0] / r, self.offsets[:, 1] / r
         sd = np.stack([gx * ux, gx * uy, gy * ux, gy * uy, gx, gy], 1)  # [n, 6, P]
+        # Project out what the comparison ignores (Baker & Matthews' linear appearance).
+        sd = sd @ self.residual.T
         H = np.einsum("p,nip,njp->nij", w, sd, sd, dtype=np.float64)
         # Levenberg damping relative to the Hessian's scale (flat directions stay put) and the
         # shape prior on the four affine terms.
@@ -507,7 +569,7 @@ class _Tracker:
         T, H, W = images.gray.shape
         self.T, self.H, self.W = T, H, W
         self.templates = _Templates.empty(cfg.template_radius, cfg.refine_damping,
-                                          cfg.refine_shape_prior)
+                                          cfg.refine_shape_prior, images.shading_invariant)
         self.query = np.zeros((0, 3))
         self.xy = np.zeros((T, 0, 2))
         self.visible = np.zeros((T, 0), bool)
@@ -756,8 +818,6 @@ class _Tracker:
     def _search(self, ids, pred, A, t, radius):
         """NCC template search within radius [n] px of pred [n, 2], the nearest of similar
         matches preferred: (best position [n, 2], its NCC [n])."""
-        import cv2
-
         r = self.cfg.template_radius
         n = len(ids)
         # The template as it should look in frame t: sample the anchor frame at
@@ -784,7 +844,7 @@ class _Tracker:
             frac = (pred[sel] - centre[sel])[:, :, None, None]
             penalty = self.cfg.search_prior * ((sx - frac[:, 0]) ** 2 + (sy - frac[:, 1]) ** 2) \
                 / S ** 2
-            res = np.stack([cv2.matchTemplate(region[i], templ[k], cv2.TM_CCOEFF_NORMED)
+            res = np.stack([_ncc_map(region[i], templ[k], self.images.shading_invariant)
                             for i, k in enumerate(sel)]).reshape(len(sel), -1)
             res = np.nan_to_num(res, nan=-1.0)  # a flat region has no defined NCC
             j = np.argmax(res - penalty.reshape(len(sel), -1), axis=1)
@@ -854,7 +914,7 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
     # the warp is already close): the affine terms join once the patch overlaps its match.
     n_shift = max(1, iterations // 3)
     for it in range(iterations):
-        cur, _ = _normalise(_sample(img, c[:, None] + u @ A.transpose(0, 2, 1)), w)
+        cur, _ = _normalise(_sample(img, c[:, None] + u @ A.transpose(0, 2, 1)), w, tpl.residual)
         b = (sd_w @ (cur - patch)[:, :, None])[..., 0].astype(np.float64)
         if it < n_shift:
             d = np.zeros((len(c), 6))
@@ -871,7 +931,7 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
         if it >= n_shift and np.abs(d).max() < 1e-3:
             break
     sample = _sample(img, c[:, None] + u @ A.transpose(0, 2, 1))
-    cur, _ = _normalise(sample, w)
+    cur, _ = _normalise(sample, w, tpl.residual)
     ncc = (cur * patch) @ w
     # The whole-window NCC ignores a flat occluder over part of the window (it adds no
     # variance); the point's own neighbourhood must still look like the template.

@@ -83,6 +83,10 @@ class MotionData:
     frames: torch.Tensor  # [T, h, w, 3] in [0, 1]
     part_masks: torch.Tensor  # [T, h, w] float
     valid: torch.Tensor  # [T, h, w] bool: off the person, inside the object's region
+    background: torch.Tensor  # [h, w, 3] in [0, 1]: what is seen where the object is not
+    background_known: torch.Tensor  # [h, w] bool: where ``background`` was observed
+    off_person: torch.Tensor  # [T, h, w] bool: off the (grown) person mask
+    silhouette_frames: torch.Tensor  # [T] bool: frames whose part mask the silhouette term uses
     gain: torch.Tensor  # [3]
     bias: torch.Tensor  # [3]
     track_x: torch.Tensor  # [M, 3] world points of the dynamic tracks (frame 0)
@@ -108,7 +112,8 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
             part_masks: np.ndarray, human_masks: np.ndarray, regions: np.ndarray,
             track_x: np.ndarray, track_px: np.ndarray, track_vis: np.ndarray,
             pairs: np.ndarray, config: Stage1Config = Stage1Config(),
-            centre: np.ndarray | None = None) -> MotionData:
+            centre: np.ndarray | None = None,
+            mask_frames: np.ndarray | None = None) -> MotionData:
     """Build :class:`MotionData`.
 
     Args:
@@ -118,6 +123,10 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
         track_x: [M, 3] world points of the dynamic tracks; track_px [T, M, 2]; track_vis [T, M].
         pairs: [P, 2] binding pairs as indices into g (moving, static).
         centre: [3] the motion parameters' centre (default: the moving Gaussians' mean).
+        mask_frames: [T] bool, the frames whose part mask was prompted at all (default all):
+            elsewhere an empty mask is no evidence that the part is absent. The silhouette
+            term is dropped on every frame when frame 0's mask, where the part is at rest,
+            disagrees with the labelled part's rendering (``silhouette_agreement_min``).
     """
     import cv2
 
@@ -136,6 +145,7 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
 
     hum = grow_masks(human_masks, config.human_margin_px)
     valid = regions & ~hum
+    bg, bg_known = _background(frames[:, y0:y1, x0:x1], (regions | hum)[:, y0:y1, x0:x1])
     K = camera.K.copy().astype(np.float64)
     # Pixel centres stay at integer coordinates under the crop and the scaling.
     K[0, 2] = (K[0, 2] - x0 + 0.5) * scale - 0.5
@@ -144,6 +154,11 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
     fr = crop(frames, cv2.INTER_AREA).astype(np.float32) / 255.0
     pm = crop(part_masks.astype(np.float32), cv2.INTER_AREA)
     va = crop(valid.astype(np.uint8), cv2.INTER_NEAREST) > 0
+    off = crop((~hum).astype(np.uint8), cv2.INTER_NEAREST) > 0
+    bgc = (cv2.resize(bg, (w, h), interpolation=cv2.INTER_AREA) if scale < 1 else bg) \
+        .astype(np.float32) / 255.0
+    bgk = (cv2.resize(bg_known.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
+           if scale < 1 else bg_known) > 0
     labels = np.asarray(labels, bool)
     static, moving = _subset(g, ~labels), _subset(g, labels)
     sidx = -np.ones(len(labels), np.int64)
@@ -159,12 +174,42 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
         centre = g.means[labels].mean(0) if labels.any() else g.means.mean(0)
     f = lambda a, dt=torch.float32: torch.as_tensor(np.asarray(a), dtype=dt)  # noqa: E731
     data = MotionData(static, moving, f(centre), f(K), f(camera.K), f(camera.T_cw),
-                      (x0, y0, w, h), f(fr), f(pm), torch.as_tensor(va), f(np.ones(3)),
+                      (x0, y0, w, h), f(fr), f(pm), torch.as_tensor(va), f(bgc),
+                      torch.as_tensor(bgk), torch.as_tensor(off),
+                      torch.as_tensor(np.ones(T, bool) if mask_frames is None
+                                      else np.asarray(mask_frames, bool)), f(np.ones(3)),
                       f(np.zeros(3)), f(track_x), f(track_px), torch.as_tensor(track_vis),
                       torch.as_tensor(pr, dtype=torch.long), f(rest),
                       float(np.hypot(H, W)), config)
     _fit_colour(data)
+    if mask_agreement(data) < config.silhouette_agreement_min:
+        data.silhouette_frames[:] = False
     return data
+
+
+@torch.no_grad()
+def mask_agreement(data: MotionData) -> float:
+    """IoU, over frame 0's pixels off the person, of the part mask with the labelled part
+    rendered at rest (1 when both are empty)."""
+    _, _, part, _ = render(data, torch.eye(3), torch.zeros(3))
+    v = data.off_person[0]
+    a, b = (part > 0.5) & v, (data.part_masks[0] > 0.5) & v
+    union = int((a | b).sum())
+    return float((a & b).sum()) / union if union else 1.0
+
+
+def _background(frames: np.ndarray, covered: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scene without the object and the person: per pixel, the median colour over the
+    frames where neither can be there (covered [T, H, W] bool: the object's possible region or
+    the person). Returns ([H, W, 3] uint8, [H, W] bool: seen at least once)."""
+    seen = ~covered
+    known = seen.any(0)
+    bg = np.zeros(frames.shape[1:], np.uint8)
+    if known.any():
+        vals = np.where(seen[:, known, None], frames[:, known].astype(np.float32), np.nan)
+        with np.errstate(all="ignore"):
+            bg[known] = np.round(np.nanmedian(vals, axis=0)).astype(np.uint8)
+    return bg, known
 
 
 def render(data: MotionData, R: torch.Tensor, t: torch.Tensor):
@@ -242,9 +287,19 @@ def render_loss(data: MotionData, t: int, R: torch.Tensor, tr: torch.Tensor) -> 
     if not bool(v.any()):
         return torch.zeros(())
     c = data.config
-    colour = (rgb - data.frames[t]).abs().mean(-1)
     shown = v & (alpha.detach() > 0.5)
+    if c.render_background:
+        # Composited over the background, the object is also compared where it should be and
+        # is not rendered: a part placed wrong shows background where the video shows it.
+        known = data.background_known & data.off_person[t]
+        comp = torch.where(known[..., None], rgb + (1 - alpha[..., None]) * data.background, rgb)
+        shown = shown | known
+    else:
+        comp = rgb
+    colour = (comp - data.frames[t]).abs().mean(-1)
     l_rgb = colour[shown].mean() / c.rgb_sigma if bool(shown.any()) else torch.zeros(())
+    if not bool(data.silhouette_frames[t]):
+        return l_rgb
     l_sil = ((part - data.part_masks[t])[v] / c.silhouette_sigma).pow(2).mean()
     return l_rgb + l_sil
 

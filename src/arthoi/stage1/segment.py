@@ -105,17 +105,22 @@ def whole_object_moves(tracks: Tracks, classes: TrackClasses, object_mask: np.nd
 def moved_frames(tracks: Tracks, classes: TrackClasses,
                  config: Stage1Config = Stage1Config()) -> np.ndarray:
     """[T] bool: frames where the dynamic tracks have travelled at least
-    ``moving_state_frac`` of their largest displacement (the part has moved)."""
+    ``moving_state_frac`` of their largest displacement (the part has moved). A frame where
+    none of them is seen keeps the last frame's state: the part hidden by the person while
+    it moves has still moved."""
     ids = classes.dynamic_ids
     T = tracks.num_frames
     if len(ids) == 0:
         return np.zeros(T, bool)
     d = np.linalg.norm(tracks.xy[:, ids] - tracks.xy[0, ids][None], axis=-1)
-    d = np.where(tracks.visible[:, ids], d, np.nan)
+    seen = tracks.visible[:, ids]
+    d = np.where(seen, d, np.nan)
     with np.errstate(all="ignore"):
-        med = np.nanmedian(d, axis=1)
+        med = np.nanmedian(np.where(seen.any(1)[:, None], d, 0.0), axis=1)
     ref = float(np.nanmax(med)) if np.isfinite(med).any() else 0.0
-    return np.nan_to_num(med, nan=0.0) >= max(config.moving_state_frac * ref, 1e-6) * (ref > 0)
+    moved = med >= max(config.moving_state_frac * ref, 1e-6) * (ref > 0)
+    held = np.maximum.accumulate(np.where(seen.any(1), np.arange(T), 0))
+    return moved[held]
 
 
 def part_prompts(tracks: Tracks, classes: TrackClasses) -> tuple[list[np.ndarray], list[np.ndarray]]:
