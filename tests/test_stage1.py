@@ -513,6 +513,14 @@ def test_components_label_hidden_gaussians_and_propagation():
     np.testing.assert_array_equal(labels, np.r_[np.ones(300, bool), np.zeros(300, bool)])
     prop = propagate_labels(means, votes.labels, votes.observed, 5)
     assert prop[:100].all() and not prop[300:400].any()
+    # A piece seen on few of its Gaussians (a panel edge-on, beside the door's edge) keeps
+    # its per-Gaussian labels, whatever those few voted.
+    few = np.arange(300) < 30
+    part = np.r_[np.where(few, 1.0, 0.0), np.zeros(300)]
+    votes = LabelVotes(part, np.zeros(600), part > 0, part > 0)
+    labels = group_by_components(means, votes, mesh)
+    np.testing.assert_array_equal(labels, votes.labels)
+    assert group_by_components(means, votes, mesh, min_observed=0.05)[:300].all()
 
 
 def test_binding_keeps_only_quasi_static_pairs():

@@ -575,6 +575,12 @@ class Stage1Config:
     """The rendering loss is evaluated on the object's crop at most this many pixels wide."""
     human_margin_px: int = 2
     """Human mask dilation (pixels) excluded from the rendering loss."""
+    piece_min_share: float = 0.6
+    """A connected piece of the collision mesh takes one label for all its Gaussians when the
+    winning label has at least this share of its votes..."""
+    piece_min_observed: float = 0.25
+    """...and at least this fraction of its Gaussians was seen by some frame (a carcass panel
+    seen edge-on, a few of its Gaussians beside the door's edge, must not follow the door)."""
     silhouette_agreement_min: float = 0.5
     """The part masks enter the silhouette term only when frame 0's mask, where the part is
     known to be at rest, overlaps the labelled part's rendering there by at least this IoU
@@ -624,8 +630,9 @@ class Stage1Config:
                      "binding_radius", "moving_state_frac", "max_joint_residual"):
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage1.{name} must be in (0, 1), got {getattr(self, name)}")
-        if not 0 <= self.silhouette_agreement_min <= 1:
-            raise ArthoiError("stage1.silhouette_agreement_min must be in [0, 1]")
+        for name in ("silhouette_agreement_min", "piece_min_share", "piece_min_observed"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ArthoiError(f"stage1.{name} must be in [0, 1]")
         for name in ("visibility_tolerance_m", "track_sigma", "track_robust", "rgb_sigma",
                      "coupling_prior_sigma_m", "coupling_contact_sigma_m",
                      "silhouette_sigma", "binding_sigma_m", "smooth_sigma_rad",

@@ -180,14 +180,17 @@ def binding_pairs(means: np.ndarray, labels: np.ndarray, camera: Camera, depth0:
 
 
 def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
-                        min_share: float = 0.6, samples: int = 3000) -> np.ndarray:
+                        min_share: float = 0.6, samples: int = 3000,
+                        min_observed: float = 0.25) -> np.ndarray:
     """Labels made consistent over the collision mesh's connected pieces.
 
     A mesh made of separate rigid pieces (a door slab, a handle, a carcass wall) says which
     Gaussians belong together: each Gaussian joins the piece whose surface is nearest, and a
     piece whose observed votes agree (the winner has ``min_share`` of them) labels all its
-    Gaussians, the ones no frame saw included (a door's back face). Pieces with split votes,
-    or a mesh in one piece, keep the per-Gaussian labels.
+    Gaussians, the ones no frame saw included (a door's back face), if at least
+    ``min_observed`` of them were seen: a carcass panel seen edge-on, a few of its Gaussians
+    beside the door's edge, must not follow the door. Pieces with split or scant votes, or a
+    mesh in one piece, keep the per-Gaussian labels.
 
     Args:
         means: [N, 3] Gaussian centres (world, initial state). mesh: a trimesh.Trimesh or None.
@@ -212,7 +215,8 @@ def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
         sel = comp == k
         part, static = votes.part[sel].sum(), votes.static[sel].sum()
         tot = part + static
-        if tot > 0 and max(part, static) >= min_share * tot:
+        seen = votes.observed[sel].mean() if sel.any() else 0.0
+        if tot > 0 and max(part, static) >= min_share * tot and seen >= min_observed:
             labels[sel] = part > static
     return labels
 

@@ -245,7 +245,8 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     def labels_from(votes: LabelVotes) -> np.ndarray:
         if whole:
             return np.ones(len(g), bool)
-        return group_by_components(g.means, votes, mesh)
+        return group_by_components(g.means, votes, mesh, min_share=c.piece_min_share,
+                                   min_observed=c.piece_min_observed)
 
     depth0 = render_object(g, cam, scale_factor=c.depth_scale_factor).depth[0]
     votes = vote_labels(g.means, cam, pm, hm, depth0, config=c)
