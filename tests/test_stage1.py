@@ -200,6 +200,26 @@ def test_fast_door_is_followed_frame_by_frame():
         assert torch.allclose(smooth_anchor(data, xi, 1), torch.zeros(6))  # frame 0 alone
 
 
+def test_track_residuals_single_out_a_track_the_motion_does_not_explain():
+    """Tracks of the door under its true motion reproject within their 0.2 px noise; one that
+    followed something else (a static point the door swung over) is off by its detour."""
+    from arthoi.stage1.motion import prepare, track_residuals
+
+    g, labels, cam, x, px, poses, _ = _door_tracks("revolute", T=10)
+    px = px.copy()
+    px[4:, 7] += np.array([6.0, -4.0])  # from frame 4 on, 7.2 px away
+    T = len(poses)
+    none = np.zeros((T, 96, 96), bool)
+    vis = np.ones((T, len(x)), bool)
+    vis[:, 9] = False  # never seen: no residual
+    data = prepare(g, labels, cam, np.zeros((T, 96, 96, 3), np.uint8), none, none, ~none, x, px,
+                   vis, np.zeros((0, 2), np.int64))
+    res = track_residuals(data, poses)
+    assert np.isnan(res[9])
+    others = np.delete(res, [7, 9])
+    assert others.max() < 0.6 and abs(res[7] - np.hypot(6.0, 4.0)) < 0.5
+
+
 def test_moved_frames_hold_while_the_part_is_hidden():
     """The part has moved on every frame after it did, including those where the person
     hides all of its tracks; frames before it moved have not."""

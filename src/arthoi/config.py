@@ -566,7 +566,10 @@ class Stage1Config:
     """Also use tracks seeded after frame 0 that land on the moving part (lifted at their
     seed frame with the first motion): a part seen edge-on in frame 0 turns into view."""
     later_track_max_px: float = 3.0
-    """...kept when the first motion reprojects them within this median error (pixels)."""
+    """...kept when the first motion reprojects them within this median error (pixels). The
+    frame-0 dynamic tracks are held to it too: those the first motion leaves farther off
+    moved for another reason (a door swung over a static point) and the first motion is
+    refitted without them."""
     render_iterations: int = 8
     """Adam steps per frame on the whole loss, with the rasteriser."""
     render_lr: float = 0.004

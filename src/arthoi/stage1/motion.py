@@ -265,6 +265,20 @@ def track_loss(data: MotionData, t: int, R: torch.Tensor, tr: torch.Tensor) -> t
     return (d * d * torch.log1p((e / d) ** 2)).mean()
 
 
+@torch.no_grad()
+def track_residuals(data: MotionData, poses: np.ndarray) -> np.ndarray:
+    """[M] each track's median reprojection error (pixels) over the frames it is seen on,
+    its point moved by the part's motion poses [T, 4, 4] (NaN: never seen)."""
+    P = torch.as_tensor(np.asarray(poses), dtype=torch.float32)
+    x = torch.einsum("tij,mj->tmi", P[:, :3, :3], data.track_x) + P[:, None, :3, 3]
+    err = (project(data, x) - data.track_px).norm(dim=-1).numpy()
+    seen = data.track_vis.numpy().any(0)
+    out = np.full(err.shape[1], np.nan)
+    if seen.any():
+        out[seen] = np.nanmedian(np.where(data.track_vis.numpy(), err, np.nan)[:, seen], axis=0)
+    return out
+
+
 def binding_loss(data: MotionData, R: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
     if len(data.pairs) == 0:
         return torch.zeros(())

@@ -28,7 +28,8 @@ from arthoi.scene.format import Scene
 from arthoi.stage1.joint import ArticulationError, Joint, refine_joint, select_joint
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
-from arthoi.stage1.motion import FrameMotion, mask_agreement, prepare, solve_frames
+from arthoi.stage1.motion import (FrameMotion, mask_agreement, prepare, solve_frames,
+                                  track_residuals)
 from arthoi.stage1.segment import (classify_tracks, hide_behind_person, moved_frames,
                                    part_masks, part_prompts, part_regions, whole_object_moves)
 
@@ -257,6 +258,18 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     data = prepare(g, labels, cam, obs.frames, pm, hm, regions, track_x, track_px, track_vis,
                    no_pairs, c, centre=track_x.mean(0) if len(track_x) else None)
     first = solve_frames(data, with_render=False) if c.use_tracking else None
+    n_outliers = 0
+    if first is not None:
+        # A "dynamic" track the part's motion does not explain moved for another reason (the
+        # door swung over a static point, the arm dragged its window): refit without them.
+        res = track_residuals(data, first.poses)
+        keep = ~(res > c.later_track_max_px)
+        if not keep.all() and keep.sum() >= 3:
+            track_x, track_px, track_vis = track_x[keep], track_px[:, keep], track_vis[:, keep]
+            data = prepare(g, labels, cam, obs.frames, pm, hm, regions, track_x, track_px,
+                           track_vis, no_pairs, c, centre=track_x.mean(0))
+            first = solve_frames(data, with_render=False)
+        n_outliers = int((~keep).sum())
     first_poses = None
     if first is not None:
         first_poses = first.poses
@@ -324,6 +337,7 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     joint = refine_joint(data, joint, moved, coupling, motion.coupled)
     lap("joint")
     stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),
+             "unexplained_tracks": n_outliers,
              "later_tracks": n_later,
              "binding_pairs": int(len(data.pairs)), "moving_gaussians": int(labels.sum()),
              "gaussians": len(g), "observed_gaussians": int(votes.observed.sum()),
