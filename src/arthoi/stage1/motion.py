@@ -96,6 +96,7 @@ class MotionData:
     rest: torch.Tensor  # [P] frame-0 lengths
     diag_px: float
     config: Stage1Config = field(default_factory=Stage1Config)
+    mask_iou0: float = 1.0  # :func:`mask_agreement` of the part masks on frame 0
 
     @property
     def num_frames(self) -> int:
@@ -138,10 +139,12 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
     scale = min(1.0, config.render_max_side / max(x1 - x0, y1 - y0))
     w, h = max(int(round((x1 - x0) * scale)), 1), max(int(round((y1 - y0) * scale)), 1)
 
+    def fit(x, interp):
+        return cv2.resize(np.ascontiguousarray(x), (w, h), interpolation=interp) \
+            if scale < 1 else x
+
     def crop(a, interp):
-        out = [cv2.resize(np.ascontiguousarray(x[y0:y1, x0:x1]), (w, h), interpolation=interp)
-               if scale < 1 else x[y0:y1, x0:x1] for x in a]
-        return np.stack(out)
+        return np.stack([fit(x[y0:y1, x0:x1], interp) for x in a])
 
     hum = grow_masks(human_masks, config.human_margin_px)
     valid = regions & ~hum
@@ -155,10 +158,8 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
     pm = crop(part_masks.astype(np.float32), cv2.INTER_AREA)
     va = crop(valid.astype(np.uint8), cv2.INTER_NEAREST) > 0
     off = crop((~hum).astype(np.uint8), cv2.INTER_NEAREST) > 0
-    bgc = (cv2.resize(bg, (w, h), interpolation=cv2.INTER_AREA) if scale < 1 else bg) \
-        .astype(np.float32) / 255.0
-    bgk = (cv2.resize(bg_known.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST)
-           if scale < 1 else bg_known) > 0
+    bgc = fit(bg, cv2.INTER_AREA).astype(np.float32) / 255.0
+    bgk = fit(bg_known.astype(np.uint8), cv2.INTER_NEAREST) > 0
     labels = np.asarray(labels, bool)
     static, moving = _subset(g, ~labels), _subset(g, labels)
     sidx = -np.ones(len(labels), np.int64)
@@ -182,7 +183,8 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
                       torch.as_tensor(pr, dtype=torch.long), f(rest),
                       float(np.hypot(H, W)), config)
     _fit_colour(data)
-    if mask_agreement(data) < config.silhouette_agreement_min:
+    data.mask_iou0 = mask_agreement(data)
+    if data.mask_iou0 < config.silhouette_agreement_min:
         data.silhouette_frames[:] = False
     return data
 

@@ -28,8 +28,7 @@ from arthoi.scene.format import Scene
 from arthoi.stage1.joint import ArticulationError, Joint, refine_joint, select_joint
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
-from arthoi.stage1.motion import (FrameMotion, mask_agreement, prepare, solve_frames,
-                                  track_residuals)
+from arthoi.stage1.motion import FrameMotion, prepare, solve_frames, track_residuals
 from arthoi.stage1.segment import (classify_tracks, hide_behind_person, moved_frames,
                                    part_masks, part_prompts, part_regions, whole_object_moves)
 
@@ -342,7 +341,7 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
              "binding_pairs": int(len(data.pairs)), "moving_gaussians": int(labels.sum()),
              "gaussians": len(g), "observed_gaussians": int(votes.observed.sum()),
              "moved_frames": int(moved.sum()), "tau_f_px": classes.threshold_px,
-             "part_mask_agreement": mask_agreement(data),
+             "part_mask_agreement": data.mask_iou0,
              "silhouette_frames": int(data.silhouette_frames.sum()),
              "final_terms": motion.terms[-1] if motion.terms else {}}
     log.info("stage I: %s, %s", joint.type, ", ".join(f"{k} {v:.1f} s"

@@ -114,12 +114,12 @@ def moved_frames(tracks: Tracks, classes: TrackClasses,
         return np.zeros(T, bool)
     d = np.linalg.norm(tracks.xy[:, ids] - tracks.xy[0, ids][None], axis=-1)
     seen = tracks.visible[:, ids]
-    d = np.where(seen, d, np.nan)
-    with np.errstate(all="ignore"):
-        med = np.nanmedian(np.where(seen.any(1)[:, None], d, 0.0), axis=1)
-    ref = float(np.nanmax(med)) if np.isfinite(med).any() else 0.0
+    some = seen.any(1)
+    med = np.zeros(T)
+    med[some] = np.nanmedian(np.where(seen, d, np.nan)[some], axis=1)
+    ref = float(med.max())
     moved = med >= max(config.moving_state_frac * ref, 1e-6) * (ref > 0)
-    held = np.maximum.accumulate(np.where(seen.any(1), np.arange(T), 0))
+    held = np.maximum.accumulate(np.where(some, np.arange(T), 0))
     return moved[held]
 
 
