@@ -220,6 +220,19 @@ def test_track_residuals_single_out_a_track_the_motion_does_not_explain():
     assert others.max() < 0.6 and abs(res[7] - np.hypot(6.0, 4.0)) < 0.5
 
 
+def test_share_of_tracks_on_the_labelled_part():
+    """The check behind "the tracks' motion and the part masks disagree": the share of the
+    moving tracks' points whose nearest Gaussian is labelled moving."""
+    from arthoi.stage1.pipeline import _share_on_labels
+
+    means = np.stack([np.linspace(0, 1, 11), np.zeros(11), np.zeros(11)], 1)
+    labels = means[:, 0] > 0.55  # the Gaussians at x = 0.6 .. 1.0
+    points = np.array([[0.61, 0.01, 0], [0.92, 0, 0.02], [0.38, 0, 0], [0.99, 0, 0]])
+    assert _share_on_labels(means, labels, points) == 0.75
+    assert _share_on_labels(means, np.zeros(11, bool), points) == 0.0
+    assert _share_on_labels(means, labels, np.zeros((0, 3))) == 0.0
+
+
 def test_moved_frames_hold_while_the_part_is_hidden():
     """The part has moved on every frame after it did, including those where the person
     hides all of its tracks; frames before it moved have not."""

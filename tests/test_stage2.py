@@ -358,3 +358,28 @@ def test_stage2_keeps_the_body_near_the_truth(fridge_run, fridge_scene):
     gt_idx = [gt.joint_names.index(body.joint_names[i]) for i in limbs]
     init_mpjpe = hm.mpjpe_cm(init[:, limbs], gt.joints[:, gt_idx])
     assert m["mpjpe_cm"] <= init_mpjpe + 0.5
+
+
+def test_orbit_keeps_the_scene_in_view_from_every_side():
+    """The orbit circles the centre at the input camera's elevation; its distance is raised
+    so that a sphere of the scene's radius fits in the view, and kept where it already does."""
+    from arthoi.export.video import orbit_cameras
+    from arthoi.geometry import look_at_T_cw
+
+    centre = np.array([0.5, -0.2, 0.8])
+    T_cw = look_at_T_cw(np.array([2.0, 1.0, 1.6]), centre)
+    eye0 = np.linalg.inv(T_cw)[:3, 3]
+    d0 = np.linalg.norm(eye0 - centre)
+    elevation = np.arcsin((eye0 - centre)[2] / d0)
+    for want in (0.0, 3.0 * d0):
+        cams = orbit_cameras(centre, T_cw, 12, min_distance=want)
+        eyes = np.stack([np.linalg.inv(P)[:3, 3] for P in cams])
+        dist = np.linalg.norm(eyes - centre, axis=1)
+        np.testing.assert_allclose(dist, max(d0, want), rtol=1e-9)
+        np.testing.assert_allclose(np.arcsin((eyes - centre)[:, 2] / dist), elevation, atol=1e-9)
+        # Every camera looks at the centre (it projects onto the optical axis).
+        for P in cams:
+            c = P[:3, :3] @ centre + P[:3, 3]
+            assert c[2] > 0 and np.hypot(c[0], c[1]) < 1e-9 * c[2]
+    np.testing.assert_allclose(np.linalg.inv(orbit_cameras(centre, T_cw, 4)[0])[:3, 3], eye0,
+                               atol=1e-9)

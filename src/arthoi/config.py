@@ -444,6 +444,10 @@ class Stage1Config:
     displacement count as frames where the part has moved (dense masks are made there)."""
     min_dynamic_tracks: int = 6
     """Fewer dynamic tracks than this: the video shows no motion of the object (an error)."""
+    min_tracks_on_part: float = 0.5
+    """At least this share of the dynamic tracks must lie on the Gaussians labelled moving;
+    fewer, and the tracks' motion and the part masks disagree (an error, not a part the
+    tracks do not show moving)."""
     free_static_fraction: float = 0.15
     """When fewer than this fraction of the object's tracks stay static, the whole object
     moves: a free rigid body (no static part to hinge on)."""
@@ -633,7 +637,8 @@ class Stage1Config:
                      "binding_radius", "moving_state_frac", "max_joint_residual"):
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage1.{name} must be in (0, 1), got {getattr(self, name)}")
-        for name in ("silhouette_agreement_min", "piece_min_share", "piece_min_observed"):
+        for name in ("silhouette_agreement_min", "piece_min_share", "piece_min_observed",
+                     "min_tracks_on_part"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ArthoiError(f"stage1.{name} must be in [0, 1]")
         for name in ("visibility_tolerance_m", "track_sigma", "track_robust", "rgb_sigma",

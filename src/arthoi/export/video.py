@@ -88,11 +88,16 @@ class MeshRenderer:
         self.renderer.delete()
 
 
-def orbit_cameras(centre: np.ndarray, T_cw: np.ndarray, n: int) -> list[np.ndarray]:
+def orbit_cameras(centre: np.ndarray, T_cw: np.ndarray, n: int,
+                  min_distance: float = 0.0) -> list[np.ndarray]:
     """n world-to-camera poses circling ``centre`` once, starting at the scene camera's
-    position (same distance and height)."""
+    position: its distance and elevation, the distance raised to ``min_distance`` when
+    shorter (world frame, z up)."""
     eye0 = np.linalg.inv(T_cw)[:3, 3]
     d = eye0 - centre
+    dist = float(np.linalg.norm(d))
+    if 0 < dist < min_distance:
+        d = d * (min_distance / dist)
     r = float(np.hypot(d[0], d[1]))
     a0 = float(np.arctan2(d[1], d[0]))
     out = []
@@ -126,8 +131,14 @@ def write_videos(out_dir: str | Path, frames: np.ndarray, fps: float, camera, pa
         pts = [m.vertices for m in (static_mesh, moving_mesh) if m is not None]
         if human_vertices is not None:
             pts.append(human_vertices[0])
-        centre = np.concatenate(pts).mean(0) if pts else np.zeros(3)
-        cams = orbit_cameras(centre, camera.T_cw, T)
+        pts = np.concatenate(pts) if pts else np.zeros((1, 3))
+        # The scene's bounding sphere stays in view from every side of the circle (seen from
+        # the input camera's side the object may be far from the centre, from behind near).
+        lo, hi = pts.min(0), pts.max(0)
+        centre = 0.5 * (lo + hi)
+        half_fov = np.arctan(0.5 * min(W, H) / float(max(camera.K[0, 0], camera.K[1, 1])))
+        reach = 1.1 * float(np.linalg.norm(pts - centre, axis=1).max()) / np.sin(half_fov)
+        cams = orbit_cameras(centre, camera.T_cw, T, min_distance=reach)
         for t in range(T):
             v = None if human_vertices is None else human_vertices[t]
             if v is not None and hand_ids is not None and contacts is not None:

@@ -165,6 +165,17 @@ def later_part_tracks(tracks, g, camera, labels: np.ndarray, poses: np.ndarray,
     return np.concatenate(ids), np.concatenate(pts)
 
 
+def _share_on_labels(means: np.ndarray, labels: np.ndarray, points: np.ndarray) -> float:
+    """Fraction of points [M, 3] whose nearest Gaussian (means [N, 3]) is labelled moving
+    (0 without points or labels)."""
+    from scipy.spatial import cKDTree
+
+    if len(points) == 0 or not labels.any():
+        return 0.0
+    _, nn = cKDTree(means).query(points, k=1)
+    return float(labels[nn].mean())
+
+
 def lift_tracks(ids: np.ndarray, tracks, g, camera,
                 alpha0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World points [M, 3] of the frame-0 tracks ``ids`` on the Gaussians' surface, and the
@@ -298,6 +309,14 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
             labels = labels_from(votes)
     lap("labels")
 
+    # The tracks that move must be on the part the labels say moves.
+    on_part = _share_on_labels(g.means, labels, track_x) if len(track_x) else float(labels.any())
+    if not labels.any() or on_part < c.min_tracks_on_part:
+        raise ArticulationError(
+            f"{scene.video}: {n_dyn} object tracks move, but the Gaussians attributed to the "
+            f"moving part ({int(labels.sum())}) hold {on_part:.0%} of them (at least "
+            f"{c.min_tracks_on_part:.0%} needed): the tracks' motion and the part masks "
+            f"disagree")
     n_later = 0
     if first_poses is not None and c.later_tracks:
         later, later_x = later_part_tracks(tracks, g, cam, labels, first_poses, dyn, c)
@@ -306,10 +325,6 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
         track_px = np.concatenate([track_px, tracks.xy[:, later]], 1)
         track_vis = np.concatenate([track_vis, tracks.visible[:, later]], 1)
 
-    if not labels.any():
-        raise ArticulationError(
-            f"{scene.video}: {n_dyn} object tracks move, but no Gaussian of the object could be "
-            f"attributed to the moving part (the tracks' motion and the part masks disagree)")
     pairs = no_pairs
     if c.use_binding and not whole:
         disp = classes.displacement[classes.dynamic]
@@ -336,7 +351,7 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     joint = refine_joint(data, joint, moved, coupling, motion.coupled)
     lap("joint")
     stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),
-             "unexplained_tracks": n_outliers,
+             "unexplained_tracks": n_outliers, "tracks_on_part": on_part,
              "later_tracks": n_later,
              "binding_pairs": int(len(data.pairs)), "moving_gaussians": int(labels.sum()),
              "gaussians": len(g), "observed_gaussians": int(votes.observed.sum()),
