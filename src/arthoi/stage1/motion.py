@@ -22,7 +22,7 @@ with Adam and the rasteriser. Every term is a mean of squared residuals over its
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -182,18 +182,22 @@ def prepare(g: Gaussians, labels: np.ndarray, camera: Camera, frames: np.ndarray
                       f(np.zeros(3)), f(track_x), f(track_px), torch.as_tensor(track_vis),
                       torch.as_tensor(pr, dtype=torch.long), f(rest),
                       float(np.hypot(H, W)), config)
-    _fit_colour(data)
-    data.mask_iou0 = mask_agreement(data)
+    with torch.no_grad():
+        rest = render(data, torch.eye(3), torch.zeros(3))  # gain and bias act on rgb only
+    _fit_colour(data, rest[0], rest[1])
+    data.mask_iou0 = mask_agreement(data, rest[2])
     if data.mask_iou0 < config.silhouette_agreement_min:
         data.silhouette_frames[:] = False
     return data
 
 
 @torch.no_grad()
-def mask_agreement(data: MotionData) -> float:
+def mask_agreement(data: MotionData, part: torch.Tensor | None = None) -> float:
     """IoU, over frame 0's pixels off the person, of the part mask with the labelled part
-    rendered at rest (1 when both are empty)."""
-    _, _, part, _ = render(data, torch.eye(3), torch.zeros(3))
+    rendered at rest (``part`` [h, w], that rendering's part coverage, when already made;
+    1 when both are empty)."""
+    if part is None:
+        part = render(data, torch.eye(3), torch.zeros(3))[2]
     v = data.off_person[0]
     a, b = (part > 0.5) & v, (data.part_masks[0] > 0.5) & v
     union = int((a | b).sum())
@@ -235,9 +239,9 @@ def render(data: MotionData, R: torch.Tensor, t: torch.Tensor):
 
 
 @torch.no_grad()
-def _fit_colour(data: MotionData) -> None:
-    """Per-channel gain and bias of the unlit Gaussians' colour against frame 0."""
-    rgb, alpha, _, _ = render(data, torch.eye(3), torch.zeros(3))
+def _fit_colour(data: MotionData, rgb: torch.Tensor, alpha: torch.Tensor) -> None:
+    """Per-channel gain and bias of the unlit Gaussians' colour against frame 0, from the
+    object rendered at rest with unit gain and zero bias (rgb [h, w, 3], alpha [h, w])."""
     sel = (alpha > 0.95) & data.valid[0]
     if int(sel.sum()) < 20:
         return
@@ -279,6 +283,14 @@ def track_residuals(data: MotionData, poses: np.ndarray) -> np.ndarray:
     if seen.any():
         out[seen] = np.nanmedian(np.where(data.track_vis.numpy(), err, np.nan)[:, seen], axis=0)
     return out
+
+
+def keep_tracks(data: MotionData, keep: np.ndarray) -> MotionData:
+    """``data`` with only the tracks ``keep`` [M] bool, the motion centred on their mean."""
+    k = torch.as_tensor(np.asarray(keep, bool))
+    x = data.track_x[k]
+    return replace(data, track_x=x, track_px=data.track_px[:, k], track_vis=data.track_vis[:, k],
+                   centre=x.mean(0))
 
 
 def binding_loss(data: MotionData, R: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:

@@ -28,7 +28,8 @@ from arthoi.scene.format import Scene
 from arthoi.stage1.joint import ArticulationError, Joint, refine_joint, select_joint
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
-from arthoi.stage1.motion import FrameMotion, prepare, solve_frames, track_residuals
+from arthoi.stage1.motion import (FrameMotion, keep_tracks, prepare, solve_frames,
+                                  track_residuals)
 from arthoi.stage1.segment import (classify_tracks, hide_behind_person, moved_frames,
                                    part_masks, part_prompts, part_regions, whole_object_moves)
 
@@ -276,8 +277,7 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
         keep = ~(res > c.later_track_max_px)
         if not keep.all() and keep.sum() >= 3:
             track_x, track_px, track_vis = track_x[keep], track_px[:, keep], track_vis[:, keep]
-            data = prepare(g, labels, cam, obs.frames, pm, hm, regions, track_x, track_px,
-                           track_vis, no_pairs, c, centre=track_x.mean(0))
+            data = keep_tracks(data, keep)
             first = solve_frames(data, with_render=False)
         n_outliers = int((~keep).sum())
     first_poses = None
