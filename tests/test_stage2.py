@@ -86,12 +86,13 @@ def test_grid_sdf_matches_the_exact_distance():
     assert np.abs(d - ref).max() < 5e-3
 
 
-def test_contact_runs_and_moving_frames():
-    from arthoi.stage2.contacts import clean_runs, moving_frames, progress
+def test_grasp_runs_and_moving_frames():
+    from arthoi.stage2.contacts import grasp_runs, moving_frames, progress
 
-    x = np.array([0, 1, 1, 0, 1, 1, 1, 0, 0, 0, 1, 0], bool)
-    # The one-frame gap is filled, the lone frame at 10 dropped.
-    assert clean_runs(x, 3).tolist() == [0, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0]
+    x = np.array([0, 1, 1, 0, 0, 1, 1, 0, 0, 0, 0, 1, 0], bool)
+    # Runs two still frames apart are one grasp; four apart are two.
+    assert grasp_runs(x, 2) == [(1, 7), (11, 12)]
+    assert grasp_runs(x, 4) == [(1, 12)]
     s = np.array([0.0, 0.0, 0.0, 0.1, 0.3, 0.5, 0.5, 0.5])
     assert moving_frames(s, 0.01).tolist() == [0, 0, 1, 1, 1, 1, 0, 0]
     P = np.tile(np.eye(4), (3, 1, 1))
@@ -99,36 +100,63 @@ def test_contact_runs_and_moving_frames():
     assert progress(P, np.zeros((5, 3))).tolist() == pytest.approx([0.0, 0.1, 0.25])
 
 
-def test_holds_carry_over_hidden_and_still_frames():
+def _door_and_hands(T=16, seed=0):
+    """A door turning 60 deg about a vertical hinge in front of the camera (frames 4-11), a
+    hand at its handle (keypoint noise 1.5 px) and a hand hanging still in front of the door
+    near where the handle starts."""
     from arthoi.geometry import revolute_pose
-    from arthoi.stage2.contacts import propagate_holds
+    from arthoi.scene.format import Camera
 
-    T = 12
-    poses = np.stack([revolute_pose(np.array([0, 0, 1.0]), np.zeros(3), 0.1 * max(t - 2, 0))
-                      if t < 8 else revolute_pose(np.array([0, 0, 1.0]), np.zeros(3), 0.5)
-                      for t in range(T)])
-    moving = np.zeros(T, bool)
-    moving[2:8] = True
-    point = np.array([0.5, 0.0, 1.0])  # the handle, in the part's frame
-    active = np.zeros((T, 2), bool)
-    active[2:5, 0] = True  # seen holding at 2-4; hidden at 5-7 while the door still turns
-    local = np.full((T, 2, 3), np.nan)
-    local[2:5, 0] = point
-    hands = np.zeros((T, 2, 3))
-    hands[:, 0] = np.einsum("tij,j->ti", poses[:, :3, :3], point) + poses[:, :3, 3]
-    hands[9:, 0] += np.array([0.0, 0.3, 0.0])  # from frame 9 the hand has let go
-    hands[:2, 0] += np.array([0.0, 0.2, 0.0])  # before frame 2 it was on its way
-    hands[:, 1] = 5.0  # the other hand is far away
-    a, loc = propagate_holds(active, local, poses, hands, moving, 0.05)
-    # Moving frames 5-7 keep the grasp; frame 8 (still, hand in place) too; 0-1 and 9+ not.
-    assert a[:, 0].tolist() == [False, False] + [True] * 7 + [False] * 3
-    assert not a[:, 1].any()
-    np.testing.assert_allclose(loc[a[:, 0], 0], np.tile(point, (7, 1)))
-    assert not active[5:].any()  # the inputs are not modified
-    # A hand resting near the part is not holding it all clip long: at most max_frames.
-    hands[9:, 0] -= np.array([0.0, 0.3, 0.0])
-    a, _ = propagate_holds(active, local, poses, hands, moving, 0.05, max_frames=2)
-    assert a[:, 0].tolist() == [False, False] + [True] * 8 + [False] * 2
+    K = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
+    T_cw = np.eye(4)
+    T_cw[:3, :3] = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # looking along +y
+    T_cw[:3, 3] = -T_cw[:3, :3] @ np.array([0.0, -2.5, 1.0])
+    camera = Camera(K=K, T_cw=T_cw, width=256, height=256)
+    angle = np.clip((np.arange(T) - 4) / 7, 0, 1) * np.deg2rad(60)
+    poses = np.stack([revolute_pose(np.array([0, 0, 1.0]), np.array([-0.4, 0, 0]), a)
+                      for a in angle])
+    handle = np.array([0.3, -0.05, 1.0])  # in the part's frame
+    X = np.einsum("tij,j->ti", poses[:, :3, :3], handle) + poses[:, :3, 3]
+    rng = np.random.default_rng(seed)
+    holder = camera.project(X)[0] + rng.normal(0, 1.5, (T, 2))
+    idle = np.tile(camera.project(X[0] + np.array([0.05, -0.3, -0.05]))[0], (T, 1))
+    return camera, poses, handle, holder, idle + rng.normal(0, 1.5, (T, 2))
+
+
+def test_hold_evidence_tells_the_holding_hand_from_one_in_front():
+    from arthoi.config import Stage2Config
+    from arthoi.stage2.contacts import hold_evidence
+
+    cfg = Stage2Config()
+    camera, poses, handle, holder, idle = _door_and_hands()
+    held = hold_evidence(camera, poses, handle, holder, 4, 12, cfg.hold_noise_px)
+    still = hold_evidence(camera, poses, handle, idle, 4, 12, cfg.hold_noise_px)
+    assert held["travel"] == pytest.approx(still["travel"]) and held["travel"] > 20
+    assert held["error"] < 0.2 < cfg.hold_error
+    # It went along with most of the handle's image motion about its median.
+    uv = camera.project(np.einsum("tij,j->ti", poses[4:12, :3, :3], handle)
+                        + poses[4:12, :3, 3])[0]
+    spread = np.linalg.norm(uv - np.median(uv, axis=0), axis=1).mean()
+    assert 0.6 * spread < held["followed"] < spread
+    # A hand that stays still follows none of the motion, wherever it is.
+    assert 0.8 < still["error"] <= 1.0 and still["followed"] < 0.1 * held["followed"]
+    offset = hold_evidence(camera, poses, handle, idle + 40.0, 4, 12, cfg.hold_noise_px)
+    assert offset["error"] == pytest.approx(still["error"])
+    # A hand whose keypoints are missing for most of the grasp gives no evidence.
+    hidden = holder.copy()
+    hidden[5:11] = np.nan
+    assert hold_evidence(camera, poses, handle, hidden, 4, 12, 2.0)["error"] == np.inf
+
+
+def test_holds_extend_while_the_hand_stays_at_the_held_point():
+    from arthoi.stage2.contacts import extend_hold
+
+    r = np.array([30, 20, 7, 3, 2, 2, 3, 2, 2, 3, 4, 30, 40, 50], float)
+    # The grasp (3-8) grows to 2 (7 px: within 6 of the 2 px at its start) and to 10.
+    assert extend_hold(r, 3, 9, 6.0, 8) == (2, 11)
+    assert extend_hold(r, 3, 9, 6.0, 1) == (2, 10)
+    r[9] = np.nan  # the hand unseen right after: the grasp ends with the motion
+    assert extend_hold(r, 3, 9, 6.0, 8) == (2, 9)
 
 
 class _Keypoints:
@@ -279,6 +307,52 @@ def test_grasp_closes_fingers_until_they_touch(body):
             -cfg.collision_margin_m)
 
 
+def test_grasp_keeps_the_hand_on_the_object(body):
+    """A wall just beyond the open hand's fingertips: curling would pull them off it (nothing
+    blocks them), so the curl stops with the hand still within the tolerance of the wall;
+    with no tolerance to keep, the same hand closes all the way."""
+    import dataclasses
+
+    import trimesh
+
+    from arthoi.config import Stage2Config
+    from arthoi.stage2.optimise import close_fingers, finger_chains
+    from arthoi.stage2.sdf import ObjectSDF
+
+    T = 2
+    motion = _standing_motion(body, T)
+    cfg = Stage2Config()
+    active = np.zeros((T, 2), bool)
+    active[:, 1] = True
+    eye = np.tile(np.eye(4), (T, 1, 1))
+    hand = body.hand_vertex_ids("right")
+    with torch.no_grad():
+        out = body.forward(motion.params)
+    wrist = out.joints[0, body.joint_index(body.hand_joint_names("right")[0])].numpy()
+    tip = out.joints[0, body.joint_index(finger_chains(body, "right")[2][-1])].numpy()
+    along = (tip - wrist) / np.linalg.norm(tip - wrist)
+    v = out.vertices[0, hand].numpy()
+    reach = float(((v - wrist) @ along).max())
+    wall = trimesh.creation.box((0.3, 0.3, 0.3))
+    wall.apply_transform(trimesh.geometry.align_vectors([0, 0, 1], along))
+    wall.apply_translation(wrist + along * (reach + 0.002 + 0.15))
+    sdf = ObjectSDF.from_meshes(wall, None, spacing=0.005)
+    P = torch.as_tensor(eye, dtype=torch.float32)
+
+    def gap(p):
+        with torch.no_grad():
+            return sdf(body.forward(p, vertex_ids=torch.as_tensor(hand)).vertices, P
+                       ).min(1).values.numpy()
+
+    p, curl = close_fingers(body, motion.params, sdf, eye, active, cfg)
+    assert (curl[:, 1] < np.deg2rad(cfg.grasp_max_deg) / 2).all()
+    assert (gap(p) <= gap(motion.params) + cfg.grasp_keep_contact_m + 1e-4).all()
+    loose = dataclasses.replace(cfg, grasp_keep_contact_m=1.0)
+    p_free, curl_free = close_fingers(body, motion.params, sdf, eye, active, loose)
+    assert curl_free[:, 1] == pytest.approx(np.deg2rad(cfg.grasp_max_deg))
+    assert (gap(p_free) > gap(motion.params) + 0.01).all()
+
+
 def test_scene_glb_reimports_with_frames_and_nodes(tmp_path):
     import pygltflib
     import trimesh
@@ -311,6 +385,35 @@ def test_scene_glb_reimports_with_frames_and_nodes(tmp_path):
     assert 2 * np.degrees(np.arccos(abs(q[-1, 3]))) == pytest.approx(np.degrees(1.0), abs=1e-3)
     loaded = trimesh.load(path)
     assert len(loaded.geometry) == 2 + T
+
+
+@pytest.mark.slow
+def test_contacts_on_a_generated_scene_pick_the_holding_hand(fridge_run, fridge_scene):
+    """On the true articulation of a generated fridge scene (observations from the run's
+    cached copy), the contacts name the hand that opens the door and its frames."""
+    from arthoi.bench.stage2 import gt_object
+    from arthoi.config import Config
+    from arthoi.perception.observe import observe
+    from arthoi.scene.format import load_scene
+    from arthoi.scene.gaussians import read_gaussians_ply
+    from arthoi.stage2.contacts import find_contacts
+
+    scene = load_scene(fridge_run.parent / "scene")
+    cfg = Config()
+    obs = observe(scene, cfg)
+    s1 = gt_object(fridge_scene.root)
+    c = find_contacts(obs, scene.camera, read_gaussians_ply(scene.object_gaussians), s1.labels,
+                      s1.joint.poses, cfg.stage2)
+    gt = np.load(fridge_scene.root / "gt" / "contacts.npy")
+    assert c.active.any(0).tolist() == gt.any(0).tolist(), c.grasps
+    assert (c.active & gt).sum() >= 0.8 * gt.sum()
+    # Frames beyond the truth only where the hand approaches or leaves the handle.
+    for t, k in zip(*np.nonzero(c.active & ~gt)):
+        near = np.nonzero(gt[:, k])[0]
+        assert np.abs(near - t).min() <= cfg.stage2.max_hold_frames, (t, k)
+    held = c.active.any(1)
+    assert np.isfinite(c.targets[c.active]).all() and np.isnan(c.targets[~c.active]).all()
+    assert c.interaction[held].all()
 
 
 @pytest.mark.slow

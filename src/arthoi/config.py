@@ -689,17 +689,25 @@ class Stage2Config:
     part_dilate_px: int = 3
     """The rendered moving-part mask is grown by this much before it meets the hand region."""
     min_contact_pixels: int = 6
-    """Fewest hand-on-part pixels for a hand to be in contact in a frame."""
-    max_contact_gap_m: float = 0.4
-    """A contact whose lifted target lies farther than this from the initial hand is refused
-    (a hand seen over the part but well in front of it)."""
-    release_distance_m: float = 0.05
-    """A contact run extends to neighbouring frames while the initial hand moves less than
-    this away from the held point (a hand that stays put still holds)."""
+    """Fewest pixels of a hand's region on the part for the held point to be lifted from them
+    (fewer: the hand is hidden, and the part pixels nearest it are lifted)."""
+    hold_reach_px: float = 10.0
+    """A hand hidden from view (no pixels of its region on the part) lifts the part pixels
+    nearest its keypoints, if they are within this distance."""
+    hold_noise_px: float = 2.0
+    """The hand keypoints' own noise (pixels per frame), added to the held point's travel
+    when a hand's following error is measured."""
+    hold_error: float = 0.5
+    """A second hand holds too when its following error (the share of the held point's image
+    motion it did not follow; 0 follows, 1 stays still) is at most this; the hand that
+    follows the most of its point's motion (pixels) always holds."""
+    release_px: float = 6.0
+    """A grasp extends to frames before and after the motion while the hand stays within this
+    many pixels more than at the grasp's end of the held point's projection."""
     max_hold_frames: int = 8
     """...and by at most this many frames each way."""
-    min_contact_run: int = 3
-    """Contact intervals shorter than this many frames are dropped; gaps up to it are filled."""
+    grasp_gap_frames: int = 6
+    """Runs of moving frames separated by at most this many still frames are one grasp."""
     max_lift_pixels: int = 48
     """Contact pixels lifted onto the object per hand and frame (a spread subset)."""
     target_offset_m: float = 0.015
@@ -751,6 +759,9 @@ class Stage2Config:
     """Body vertices the silhouette loss samples."""
     grasp_max_deg: float = 80.0
     """Largest finger curl of a grasp; the fingers close until they touch."""
+    grasp_keep_contact_m: float = 0.003
+    """...and only while the hand's nearest vertex stays within this of its distance to the
+    object with the hand open (curling must not lift the hand off the part)."""
     num_threads: int = 1
     """torch CPU threads during Stage II (small tensors: one thread is fastest); 0 leaves
     torch's setting."""
@@ -759,19 +770,20 @@ class Stage2Config:
         for name in ("state_moving_fraction",):
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage2.{name} must be in (0, 1), got {getattr(self, name)}")
-        for name in ("hand_radius_scale", "hand_min_radius_px", "max_contact_gap_m",
-                     "release_distance_m",
+        for name in ("hand_radius_scale", "hand_min_radius_px", "hold_reach_px",
+                     "hold_error", "release_px",
                      "learning_rate", "silhouette_sigma_px", "prior_sigma_rad", "prior_sigma_m",
                      "contact_sigma_m", "sdf_spacing_m", "foot_contact_height_m",
-                     "grasp_max_deg"):
+                     "grasp_max_deg", "grasp_keep_contact_m"):
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage2.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_keypoints", "w_silhouette", "w_prior", "w_contact", "w_collision",
                      "w_foot_sliding", "w_floor", "w_smooth", "w_limits", "collision_margin_m",
-                     "target_offset_m", "part_dilate_px", "iterations", "num_threads"):
+                     "target_offset_m", "part_dilate_px", "iterations", "num_threads",
+                     "hold_noise_px", "grasp_gap_frames"):
             if getattr(self, name) < 0:
                 raise ArthoiError(f"stage2.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("min_contact_pixels", "min_contact_run", "max_lift_pixels",
+        for name in ("min_contact_pixels", "max_lift_pixels",
                      "max_hold_frames", "collision_vertices", "silhouette_vertices"):
             if getattr(self, name) < 1:
                 raise ArthoiError(f"stage2.{name} must be >= 1, got {getattr(self, name)}")

@@ -1,19 +1,23 @@
 """Interaction frames and 3D hand-contact targets (SPEC §3.3.1-2).
 
-A hand is in contact in a frame when its image region (a disk around its MediaPipe hand
-keypoints, within the human mask) covers enough of the Stage-I moving part's rendered mask.
-The covered pixels are lifted onto the reconstructed object's surface at that frame (ray-splat
-intersection with the part moved by P(t)), so every target lies on the part and, kept in the
-part's own frame, moves with it. Frames where the joint state changes must be held by a hand:
-if none is seen on the part, the hand nearest its mask is; if no hand is seen at all (hidden
-behind the part or the body), the grasp of the nearest frame that has one is kept, fixed on the
-part. A run of contact frames extends while the initial hand stays near the held point.
-Frames: world; pixels OpenCV.
+The part moves only while a hand holds it, at a point fixed on the part. For each grasp (a run
+of frames where the Stage-I joint state changes), each hand's candidate held point is lifted
+from the image onto the reconstructed object: the pixels where the hand's region (a disk
+around its MediaPipe hand keypoints, within the human mask) covers the part's rendered mask,
+or the part pixels nearest the hand when it is hidden, intersected with the part moved by
+P(t) and taken back to the part's frame (median over the grasp). A hand holds the part when
+its keypoints follow that point's projection while the part moves: the point must travel in
+the image well beyond the hand's distance from it (``hold_evidence``). Overlap in the image
+alone is not enough: a hand hanging in front of a door overlaps it without holding it. The
+hand that follows most of the point's motion holds; the other too when it also follows
+closely (a box carried in two hands). A grasp extends before and after the motion while the hand stays at the held point
+(approach and release). Targets are the held points moved with the part, so they move with
+it. Frames: world; pixels OpenCV.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -30,12 +34,15 @@ class ContactTargets:
     """Per-frame hand contacts on the moving part (T frames, hands ordered left, right).
 
     Attributes:
-        interaction: [T] bool, interaction candidates (the state changes or a hand is on the
-            part).
+        interaction: [T] bool, interaction candidates (the state changes or a hand holds).
         active: [T, 2] bool, the hand is in contact.
-        targets: [T, 2, 3] world target points (NaN where inactive).
-        local: [T, 2, 3] the same points in the part's initial-state frame, P(t)^-1 K(t).
-        pixels: [T, 2] hand-on-part pixels seen (0 where the contact was inferred).
+        targets: [T, 2, 3] world target points (NaN where inactive): the held point moved
+            by P(t), ``target_offset_m`` toward the camera.
+        local: [T, 2, 3] the held points on the part's surface in its initial-state frame
+            (NaN where inactive).
+        pixels: [T, 2] hand-on-part pixels seen in active frames (0 where the hand was hidden).
+        grasps: per grasp, its frames, each hand's evidence (``hold_evidence``'s following
+            error, pixels followed and the held point's travel) and the hands that hold.
     """
 
     interaction: np.ndarray
@@ -43,6 +50,7 @@ class ContactTargets:
     targets: np.ndarray
     local: np.ndarray
     pixels: np.ndarray
+    grasps: list[dict] = field(default_factory=list)
 
 
 def progress(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -87,67 +95,102 @@ def hand_regions(keypoints, human_masks: np.ndarray, scale: float, min_radius: f
     return out
 
 
+def hand_centres_2d(keypoints, min_confidence: float = 0.05) -> np.ndarray:
+    """[T, 2, 2] image centre of each hand's keypoints (NaN where none is confident)."""
+    T = keypoints.uv.shape[0]
+    out = np.full((T, 2, 2), np.nan)
+    for k, side in enumerate(HANDS):
+        ids = list(_HAND_LANDMARKS[side])
+        uv, conf = keypoints.uv[:, ids], keypoints.confidence[:, ids]
+        ok = np.isfinite(uv).all(-1) & (conf > min_confidence)
+        for t in np.nonzero(ok.any(1))[0]:
+            out[t, k] = uv[t, ok[t]].mean(0)
+    return out
+
+
 def _runs(x: np.ndarray) -> list[tuple[int, int]]:
     """[start, end) of each run of True in x [T]."""
     d = np.diff(np.concatenate([[0], x.astype(int), [0]]))
     return list(zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]))
 
 
-def clean_runs(x: np.ndarray, min_run: int) -> np.ndarray:
-    """Fill gaps shorter than ``min_run`` frames between contacts, then drop contact runs
-    shorter than it."""
-    x = x.copy()
-    runs = _runs(x)
-    for (_, e0), (s1, _) in zip(runs[:-1], runs[1:]):
-        if s1 - e0 < min_run:
-            x[e0:s1] = True
-    for s, e in _runs(x):
-        if e - s < min_run:
-            x[s:e] = False
-    return x
+def grasp_runs(moving: np.ndarray, max_gap: int) -> list[tuple[int, int]]:
+    """[start, end) of each grasp: runs of moving frames, joined across still gaps of at most
+    ``max_gap`` frames (the hand holds a door it pauses)."""
+    out: list[list[int]] = []
+    for s, e in _runs(moving):
+        if out and s - out[-1][1] <= max_gap:
+            out[-1][1] = e
+        else:
+            out.append([s, e])
+    return [(int(s), int(e)) for s, e in out]
 
 
-def propagate_holds(active: np.ndarray, local: np.ndarray, poses: np.ndarray,
-                    hand_joints: np.ndarray, moving: np.ndarray, release_m: float,
-                    max_frames: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """Carry grasps to frames without image evidence (copies returned).
+def hold_evidence(camera, poses: np.ndarray, point: np.ndarray, centres: np.ndarray,
+                  start: int, end: int, noise_px: float) -> dict:
+    """How well a hand follows a point fixed on the part while it moves.
 
-    - The part moves only while it is held, at a point fixed on the part: a moving frame
-      (``moving`` [T]) where no hand is active keeps the grasp of the nearest frame with one.
-    - A hand that stays where it held the part still holds it: each contact run extends, both
-      ways, by at most ``max_frames``, while the hand (``hand_joints`` [T, 2, 3], world)
-      moves less than ``release_m`` farther from the held point than it was at the run's end
-      (a hand resting near the part is not holding it for the whole clip).
+    Over the grasp's frames where the hand is detected, with o the median offset from the
+    point's projection p(t) to the hand's centre h(t) and p̄ the median projection:
+    ``error`` = Σ |h - p - o| / (Σ |p - p̄| + n noise), the worst third of the frames left out
+    (a holding hand hidden behind the part for a while, its keypoints guessed, still counts).
+    A hand that holds has error near 0; one that stays still, 1, wherever it is; one that
+    moves otherwise, more. Neither the offset between the hand's centre and the point nor
+    the frame the grasp starts at matters. ``followed`` = mean over the same frames of
+    |p - p̄| - |h - p - o| (pixels): how much of the point's image motion the hand went
+    along with; a point near the hinge barely moves, so a hand beside it follows little
+    however still it is.
 
     Args:
-        active: [T, 2] bool; local: [T, 2, 3] held points in the part's frame (finite where
-            active); poses: [T, 4, 4] the part's motion.
+        poses: [T, 4, 4] the part's motion; point: [3] in the part's initial-state frame.
+        centres: [T, 2] the hand's image centre (NaN where not detected).
+        start, end: the grasp's frames [start, end).
+        noise_px: the keypoints' own noise.
+
+    Returns a dict: ``error``; ``followed``; ``travel`` (pixels the point's projection moves
+    over the grasp); ``residual`` [T] |h - p - o| (inf where the hand is not detected),
+    which ``extend_hold`` uses.
     """
-    active, local = active.copy(), local.copy()
-    T = len(active)
-    held = np.nonzero(active.any(1))[0]
-    if len(held):
-        for t in np.nonzero(moving & ~active.any(1))[0]:
-            s = held[np.argmin(np.abs(held - t))]
-            for k in np.nonzero(active[s])[0]:
-                active[t, k], local[t, k] = True, local[s, k]
-    for k in range(2):
-        for s0, e0 in _runs(active[:, k]):
-            for end, step in ((e0 - 1, 1), (s0, -1)):
-                X = poses[end, :3, :3] @ local[end, k] + poses[end, :3, 3]
-                d0 = np.linalg.norm(hand_joints[end, k] - X)
-                t = end + step
-                while 0 <= t < T and not active[t, k] and abs(t - end) <= max_frames:
-                    Xt = poses[t, :3, :3] @ local[end, k] + poses[t, :3, 3]
-                    if np.linalg.norm(hand_joints[t, k] - Xt) - d0 > release_m:
-                        break
-                    active[t, k], local[t, k] = True, local[end, k]
-                    t += step
-    return active, local
+    X = np.einsum("tij,j->ti", poses[:, :3, :3], point) + poses[:, :3, 3]
+    uv, _ = camera.project(X)
+    seen = np.nonzero(np.isfinite(centres[start:end]).all(1))[0] + start
+    travel = float(np.linalg.norm(uv[start:end] - uv[start], axis=1).max())
+    residual = np.full(len(uv), np.inf)
+    if len(seen) < max(2, (end - start) // 2):  # hidden most of the grasp: no evidence
+        return {"error": np.inf, "followed": -np.inf, "travel": travel, "residual": residual}
+    offset = np.median(centres[seen] - uv[seen], axis=0)
+    found = np.isfinite(centres).all(1)
+    residual[found] = np.linalg.norm(centres[found] - uv[found] - offset, axis=1)
+    spread = np.linalg.norm(uv[seen] - np.median(uv[seen], axis=0), axis=1)
+    keep = np.argsort(residual[seen])[:max(2, int(np.ceil(len(seen) * 2 / 3)))]
+    r, m = residual[seen][keep], spread[keep]
+    return {"error": float(r.sum() / (m.sum() + len(keep) * noise_px)),
+            "followed": float((m - r).mean()), "travel": travel, "residual": residual}
 
 
-def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
-                  hand_joints: np.ndarray, config, full_view=None) -> ContactTargets:
+def extend_hold(residual: np.ndarray, start: int, end: int, release_px: float,
+                max_frames: int) -> tuple[int, int]:
+    """Grow a grasp [start, end) both ways while the hand stays at the held point: its
+    residual (``hold_evidence``) at most ``release_px`` above the grasp's at that end, for at
+    most ``max_frames`` frames each way; a frame where the hand is not seen ends it."""
+    T = len(residual)
+    inside = residual[start:end]
+    s, e = start, end
+    near = inside[:3][np.isfinite(inside[:3])]
+    if len(near):
+        limit = float(np.median(near)) + release_px
+        while s > 0 and start - s < max_frames and residual[s - 1] <= limit:
+            s -= 1
+    far = inside[-3:][np.isfinite(inside[-3:])]
+    if len(far):
+        limit = float(np.median(far)) + release_px
+        while e < T and e - end < max_frames and residual[e] <= limit:
+            e += 1
+    return s, e
+
+
+def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray, config,
+                  full_view=None) -> ContactTargets:
     """Contact frames and 3D targets.
 
     Args:
@@ -156,7 +199,6 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
         gaussians: the object's Gaussians (initial state, world frame).
         labels: [N] bool Stage-I moving part.
         poses: [T, 4, 4] Stage-I part motion.
-        hand_joints: [T, 2, 3] the initial motion's hand centres (left, right), world.
         config: ``Stage2Config``.
         full_view: the whole object rendered with the part moved (``render_object``), if the
             caller has it.
@@ -167,70 +209,76 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
     T = len(poses)
     part = gaussians.subset(labels)
     full = full_view or render_object(gaussians, camera, labels, poses)
-    # The part where nothing of the object hides it, grown so the hand's edge meets it.
+    # The part where nothing of the object hides it; grown, so the hand's edge meets it.
     visible = full.mask() & (full.part > 0.5)
     kernel = np.ones((2 * config.part_dilate_px + 1,) * 2, np.uint8)
     part_masks = np.stack([cv2.dilate(m.astype(np.uint8), kernel) > 0 for m in visible])
     regions = hand_regions(obs.keypoints, obs.human_masks, config.hand_radius_scale,
                            config.hand_min_radius_px)
-    on_part = regions & part_masks[:, None]
-    pixels = on_part.reshape(T, 2, -1).sum(-1)
+    pixels = (regions & part_masks[:, None]).reshape(T, 2, -1).sum(-1)
+    centres = hand_centres_2d(obs.keypoints)
     moving = moving_frames(progress(poses, part.means[::max(len(part) // 500, 1)]),
                            config.state_moving_fraction)
-    seen = pixels >= config.min_contact_pixels
-    # A moving part is held: by the hand seen on it, else by the hand nearest its mask.
-    for t in np.nonzero(moving & ~seen.any(1))[0]:
-        if not part_masks[t].any():
-            continue
-        dist = cv2.distanceTransform((~part_masks[t]).astype(np.uint8), cv2.DIST_L2, 3)
-        near = [float(dist[regions[t, k]].min()) if regions[t, k].any() else np.inf
-                for k in range(2)]
-        if np.isfinite(min(near)):
-            seen[t, int(np.argmin(near))] = True
-    interaction = moving | seen.any(1)
-
+    inv = invert_se3(np.asarray(poses, np.float64))
     rng = np.random.default_rng(0)
-    targets = np.full((T, 2, 3), np.nan)
-    for t in range(T):
-        for k in range(2):
-            if not seen[t, k]:
-                continue
-            ys, xs = np.nonzero(on_part[t, k] if pixels[t, k] else part_masks[t])
-            if pixels[t, k] == 0:  # inferred: the part pixels nearest the hand
-                c = np.argwhere(regions[t, k]).mean(0)
-                order = np.argsort((ys - c[0]) ** 2 + (xs - c[1]) ** 2)
-                ys, xs = ys[order[:config.max_lift_pixels]], xs[order[:config.max_lift_pixels]]
-            elif len(ys) > config.max_lift_pixels:
+
+    def lift(t: int, k: int) -> np.ndarray | None:
+        """The hand's held point at frame t in the part's frame: the visible part under its
+        region, else (hidden hand) the part pixels nearest its centre, within reach."""
+        if not np.isfinite(centres[t, k]).all() or not visible[t].any():
+            return None
+        under = regions[t, k] & visible[t]
+        if under.sum() >= config.min_contact_pixels:
+            ys, xs = np.nonzero(under)
+            if len(ys) > config.max_lift_pixels:
                 pick = rng.choice(len(ys), config.max_lift_pixels, replace=False)
                 ys, xs = ys[pick], xs[pick]
-            px = np.stack([xs, ys], 1).astype(np.float64)
-            z, hit = surface_depth(gaussians, camera, px, pose_labels=(poses[t], labels))
-            good = (hit >= 0) & np.isfinite(z)
-            good[good] &= labels[hit[good]]
-            if not good.any():
+        else:
+            ys, xs = np.nonzero(visible[t])
+            d2 = (xs - centres[t, k, 0]) ** 2 + (ys - centres[t, k, 1]) ** 2
+            order = np.argsort(d2)[:config.max_lift_pixels]
+            if d2[order[0]] > config.hold_reach_px ** 2:
+                return None
+            ys, xs = ys[order], xs[order]
+        px = np.stack([xs, ys], 1).astype(np.float64)
+        z, hit = surface_depth(gaussians, camera, px, pose_labels=(poses[t], labels))
+        good = (hit >= 0) & np.isfinite(z)
+        good[good] &= labels[hit[good]]
+        if not good.any():
+            return None
+        X = np.median(_backproject(camera, px[good], z[good]), 0)
+        return inv[t, :3, :3] @ X + inv[t, :3, 3]
+
+    active = np.zeros((T, 2), bool)
+    local = np.full((T, 2, 3), np.nan)
+    grasps = []
+    for start, end in grasp_runs(moving, config.grasp_gap_frames):
+        evidence = []
+        for k in range(2):
+            lifts = [x for t in range(max(0, start - 2), end) if (x := lift(t, k)) is not None]
+            if not lifts:
+                evidence.append(None)
                 continue
-            X = _backproject(camera, px[good], z[good])
-            target = np.median(X, 0)
-            toward = camera.center - target
-            target = target + config.target_offset_m * toward / np.linalg.norm(toward)
-            if np.linalg.norm(target - hand_joints[t, k]) <= config.max_contact_gap_m:
-                targets[t, k] = target
-    active = np.isfinite(targets).all(-1)
-    for k in range(2):
-        active[:, k] = clean_runs(active[:, k], config.min_contact_run)
-    # In the part's frame a held point does not move: frames of a contact run without a
-    # target of their own take the nearest one's.
-    inv = invert_se3(np.asarray(poses, np.float64))
-    local = np.einsum("tij,tkj->tki", inv[:, :3, :3], targets) + inv[:, None, :3, 3]
-    for k in range(2):
-        have = np.nonzero(active[:, k] & np.isfinite(local[:, k]).all(-1))[0]
-        for t in np.nonzero(active[:, k])[0]:
-            if len(have) == 0:
-                active[t, k] = False
-            elif not np.isfinite(local[t, k]).all():
-                local[t, k] = local[have[np.argmin(np.abs(have - t))], k]
-    active, local = propagate_holds(active, local, poses, hand_joints, moving,
-                                    config.release_distance_m, config.max_hold_frames)
-    local[~active] = np.nan
+            point = np.median(np.stack(lifts), 0)
+            ev = hold_evidence(camera, poses, point, centres[:, k], start, end,
+                               config.hold_noise_px)
+            evidence.append(ev | {"point": point})
+        best = int(np.argmax([ev["followed"] if ev else -np.inf for ev in evidence]))
+        holders = [k for k in range(2) if evidence[k] is not None and (
+            k == best or evidence[k]["error"] <= config.hold_error)]
+        for k in holders:
+            s, e = extend_hold(evidence[k]["residual"], start, end, config.release_px,
+                               config.max_hold_frames)
+            active[s:e, k] = True
+            local[s:e, k] = evidence[k]["point"]
+        grasps.append({"frames": [start, end], "holders": [HANDS[k] for k in holders],
+                       "evidence": {HANDS[k]: None if ev is None else {
+                           "error": float(ev["error"]), "followed_px": float(ev["followed"]),
+                           "travel_px": float(ev["travel"])}
+                           for k, ev in enumerate(evidence)}})
     targets = np.einsum("tij,tkj->tki", poses[:, :3, :3], local) + poses[:, None, :3, 3]
-    return ContactTargets(interaction, active, targets, local, pixels * active)
+    toward = camera.center - targets
+    targets = targets + config.target_offset_m * toward / np.linalg.norm(
+        toward, axis=-1, keepdims=True)
+    return ContactTargets(moving | active.any(1), active, targets, local, pixels * active,
+                          grasps)

@@ -291,9 +291,10 @@ def close_fingers(body: BodyModel, params: BodyParams, sdf: ObjectSDF, poses: np
                   active: np.ndarray, config) -> tuple[BodyParams, np.ndarray]:
     """Curl each contacting hand's fingers, frame by frame, as far as they go (up to
     ``grasp_max_deg``) before a finger vertex would pass ``collision_margin_m`` into the
-    object (or deeper than the open hand already was); the curl then ramps in and out over
-    two frames. Returns the new parameters and the
-    curl [T, 2] (radians)."""
+    object (or deeper than the open hand already was), or before the hand's nearest vertex
+    would be more than ``grasp_keep_contact_m`` farther from the object than with the hand
+    open (fingers resting on a flat side must not curl off it); the curl then ramps in and
+    out over two frames. Returns the new parameters and the curl [T, 2] (radians)."""
     T = params.num_frames
     levels = np.deg2rad(np.linspace(0.0, config.grasp_max_deg, 9))
     curl = np.zeros((T, 2))
@@ -306,23 +307,30 @@ def close_fingers(body: BodyModel, params: BodyParams, sdf: ObjectSDF, poses: np
         slots = torch.tensor([body.joint_index(n) - 1 for n in axes])
         A = torch.as_tensor(np.stack(list(axes.values())), dtype=torch.float32)  # [F, 3]
         fingers = np.concatenate([body._vertices_of_joints(c) for c in finger_chains(body, side)])
-        vid = torch.as_tensor(fingers, dtype=torch.long)
+        hand = np.union1d(body.hand_vertex_ids(side), fingers)
+        vid = torch.as_tensor(hand, dtype=torch.long)
+        is_finger = torch.as_tensor(np.isin(hand, fingers))
         frames = np.nonzero(active[:, k])[0]
+
+        def measure(trial: BodyParams, t: int) -> tuple[float, float]:
+            """Deepest finger point and the hand's gap to the object (signed distances)."""
+            with torch.no_grad():
+                d = sdf(body.forward(trial, vertex_ids=vid).vertices, P[t:t + 1])[0]
+            return float(d[is_finger].min()), max(float(d.min()), 0.0)
+
         for t in frames:
             best = 0.0
-            with torch.no_grad():  # a finger already inside (the body's own error) may stay
-                rest = sdf(body.forward(BodyParams(
-                    params.global_orient[t:t + 1], params.transl[t:t + 1], pose[t:t + 1],
-                    params.shape), vertex_ids=vid).vertices, P[t:t + 1])
-            floor = min(float(rest.min()), 0.0) - config.collision_margin_m
+            # A finger already inside (the body's own error) may stay as deep.
+            depth0, gap0 = measure(BodyParams(params.global_orient[t:t + 1],
+                                              params.transl[t:t + 1], pose[t:t + 1],
+                                              params.shape), t)
+            floor = min(depth0, 0.0) - config.collision_margin_m
             for a in levels[1:]:
                 trial = BodyParams(params.global_orient[t:t + 1], params.transl[t:t + 1],
                                    pose[t:t + 1].clone(), params.shape)
                 trial.body_pose[0, slots] = pose[t, slots] + a * A
-                with torch.no_grad():
-                    v = body.forward(trial, vertex_ids=vid).vertices
-                    d = sdf(v, P[t:t + 1])
-                if float(d.min()) < floor:
+                depth, gap = measure(trial, t)
+                if depth < floor or gap > gap0 + config.grasp_keep_contact_m:
                     break
                 best = a
             curl[t, k] = best
