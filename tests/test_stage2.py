@@ -157,6 +157,9 @@ def test_holds_extend_while_the_hand_stays_at_the_held_point():
     assert extend_hold(r, 3, 9, 6.0, 1) == (2, 10)
     r[9] = np.nan  # the hand unseen right after: the grasp ends with the motion
     assert extend_hold(r, 3, 9, 6.0, 8) == (2, 9)
+    # A reconstructed motion that goes on after the hand left (11-13): trimmed back to 10.
+    r[9] = 3
+    assert extend_hold(r, 3, 14, 6.0, 8) == (2, 11)
 
 
 class _Keypoints:
@@ -401,9 +404,12 @@ def test_contacts_on_a_generated_scene_pick_the_holding_hand(fridge_run, fridge_
     scene = load_scene(fridge_run.parent / "scene")
     cfg = Config()
     obs = observe(scene, cfg)
+    from arthoi.stage1.joint_opt import hand_centres
+
     s1 = gt_object(fridge_scene.root)
-    c = find_contacts(obs, scene.camera, read_gaussians_ply(scene.object_gaussians), s1.labels,
-                      s1.joint.poses, cfg.stage2)
+    g = read_gaussians_ply(scene.object_gaussians)
+    hands = hand_centres(obs.motion.joints, list(obs.motion.joint_names))
+    c = find_contacts(obs, scene.camera, g, s1.labels, s1.joint.poses, hands, cfg.stage2)
     gt = np.load(fridge_scene.root / "gt" / "contacts.npy")
     assert c.active.any(0).tolist() == gt.any(0).tolist(), c.grasps
     assert (c.active & gt).sum() >= 0.8 * gt.sum()
@@ -414,6 +420,12 @@ def test_contacts_on_a_generated_scene_pick_the_holding_hand(fridge_run, fridge_
     held = c.active.any(1)
     assert np.isfinite(c.targets[c.active]).all() and np.isnan(c.targets[~c.active]).all()
     assert c.interaction[held].all()
+    # An initial hand that never moves cannot have carried the door's handle: refused.
+    still = find_contacts(obs, scene.camera, g, s1.labels, s1.joint.poses,
+                          np.repeat(hands[:1], len(hands), 0), cfg.stage2)
+    assert not still.active.any()
+    assert [set(gr["refused"]) for gr in still.grasps] == [
+        set(gr["holders"]) for gr in c.grasps]
 
 
 @pytest.mark.slow

@@ -701,6 +701,13 @@ class Stage2Config:
     """A second hand holds too when its following error (the share of the held point's image
     motion it did not follow; 0 follows, 1 stays still) is at most this; the hand that
     follows the most of its point's motion (pixels) always holds."""
+    hold_travel_ratio: float = 3.0
+    """A holding hand is refused when its held point travels (metres, over the grasp) more than
+    this many times the initial motion's hand plus ``hold_travel_slack_m``: the object's
+    motion is then not what the hand did (a wrong Stage-I joint would drag the body along).
+    On the standard suite's true articulations the ratio is at most 1.6."""
+    hold_travel_slack_m: float = 0.15
+    """...(the initial hand's own error)."""
     release_px: float = 6.0
     """A grasp extends to frames before and after the motion while the hand stays within this
     many pixels more than at the grasp's end of the held point's projection."""
@@ -771,7 +778,7 @@ class Stage2Config:
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage2.{name} must be in (0, 1), got {getattr(self, name)}")
         for name in ("hand_radius_scale", "hand_min_radius_px", "hold_reach_px",
-                     "hold_error", "release_px",
+                     "hold_error", "release_px", "hold_travel_ratio",
                      "learning_rate", "silhouette_sigma_px", "prior_sigma_rad", "prior_sigma_m",
                      "contact_sigma_m", "sdf_spacing_m", "foot_contact_height_m",
                      "grasp_max_deg", "grasp_keep_contact_m"):
@@ -780,7 +787,7 @@ class Stage2Config:
         for name in ("w_keypoints", "w_silhouette", "w_prior", "w_contact", "w_collision",
                      "w_foot_sliding", "w_floor", "w_smooth", "w_limits", "collision_margin_m",
                      "target_offset_m", "part_dilate_px", "iterations", "num_threads",
-                     "hold_noise_px", "grasp_gap_frames"):
+                     "hold_noise_px", "grasp_gap_frames", "hold_travel_slack_m"):
             if getattr(self, name) < 0:
                 raise ArthoiError(f"stage2.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("min_contact_pixels", "max_lift_pixels",

@@ -10,8 +10,9 @@ its keypoints follow that point's projection while the part moves: the point mus
 the image well beyond the hand's distance from it (``hold_evidence``). Overlap in the image
 alone is not enough: a hand hanging in front of a door overlaps it without holding it. The
 hand that follows most of the point's motion holds; the other too when it also follows
-closely (a box carried in two hands). A grasp extends before and after the motion while the hand stays at the held point
-(approach and release). Targets are the held points moved with the part, so they move with
+closely (a box carried in two hands), unless its held point travels far more than the initial motion's hand does (a
+Stage-I motion the hand did not make). A grasp extends before and after the motion while the
+hand stays at the held point (approach and release). Targets are the held points moved with the part, so they move with
 it. Frames: world; pixels OpenCV.
 """
 
@@ -42,7 +43,8 @@ class ContactTargets:
             (NaN where inactive).
         pixels: [T, 2] hand-on-part pixels seen in active frames (0 where the hand was hidden).
         grasps: per grasp, its frames, each hand's evidence (``hold_evidence``'s following
-            error, pixels followed and the held point's travel) and the hands that hold.
+            error, pixels followed and the held point's travel), the hands that hold, and
+            those refused with the reason.
     """
 
     interaction: np.ndarray
@@ -170,18 +172,30 @@ def hold_evidence(camera, poses: np.ndarray, point: np.ndarray, centres: np.ndar
 
 def extend_hold(residual: np.ndarray, start: int, end: int, release_px: float,
                 max_frames: int) -> tuple[int, int]:
-    """Grow a grasp [start, end) both ways while the hand stays at the held point: its
-    residual (``hold_evidence``) at most ``release_px`` above the grasp's at that end, for at
-    most ``max_frames`` frames each way; a frame where the hand is not seen ends it."""
+    """The frames a hand holds, from a grasp [start, end) and its residual
+    (``hold_evidence``): first the grasp's ends are trimmed while the hand is more than
+    ``release_px`` beyond its median residual over the grasp (a part whose reconstructed
+    motion drifts on after the hand let go); then the hold grows both ways while the hand
+    stays at the held point, its residual at most ``release_px`` above the hold's at that
+    end, for at most ``max_frames`` frames each way; a frame where the hand is not seen ends
+    it."""
     T = len(residual)
-    inside = residual[start:end]
+    inside = residual[start:end][np.isfinite(residual[start:end])]
+    if len(inside):
+        limit = float(np.median(inside)) + release_px
+        while end - start > 1 and not residual[start] <= limit:
+            start += 1
+        while end - start > 1 and not residual[end - 1] <= limit:
+            end -= 1
     s, e = start, end
-    near = inside[:3][np.isfinite(inside[:3])]
+    near = residual[start:start + 3]
+    near = near[np.isfinite(near)]
     if len(near):
         limit = float(np.median(near)) + release_px
         while s > 0 and start - s < max_frames and residual[s - 1] <= limit:
             s -= 1
-    far = inside[-3:][np.isfinite(inside[-3:])]
+    far = residual[max(start, end - 3):end]
+    far = far[np.isfinite(far)]
     if len(far):
         limit = float(np.median(far)) + release_px
         while e < T and e - end < max_frames and residual[e] <= limit:
@@ -189,8 +203,8 @@ def extend_hold(residual: np.ndarray, start: int, end: int, release_px: float,
     return s, e
 
 
-def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray, config,
-                  full_view=None) -> ContactTargets:
+def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
+                  hand_joints: np.ndarray, config, full_view=None) -> ContactTargets:
     """Contact frames and 3D targets.
 
     Args:
@@ -199,6 +213,9 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
         gaussians: the object's Gaussians (initial state, world frame).
         labels: [N] bool Stage-I moving part.
         poses: [T, 4, 4] Stage-I part motion.
+        hand_joints: [T, 2, 3] the initial motion's hand centres (left, right), world: a
+            held point that travels far more than the hand holding it is refused (the
+            object's motion is then not what the hand did).
         config: ``Stage2Config``.
         full_view: the whole object rendered with the part moved (``render_object``), if the
             caller has it.
@@ -266,12 +283,23 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
         best = int(np.argmax([ev["followed"] if ev else -np.inf for ev in evidence]))
         holders = [k for k in range(2) if evidence[k] is not None and (
             k == best or evidence[k]["error"] <= config.hold_error)]
+        refused = {}
+        for k in holders:
+            X = poses[start:end, :3, :3] @ evidence[k]["point"] + poses[start:end, :3, 3]
+            point_m = float(np.linalg.norm(X - X[0], axis=1).max())
+            hand_m = float(np.linalg.norm(hand_joints[start:end, k] - hand_joints[start, k],
+                                          axis=1).max())
+            if point_m > config.hold_travel_ratio * hand_m + config.hold_travel_slack_m:
+                refused[HANDS[k]] = (f"the held point travels {point_m:.2f} m while the hand "
+                                     f"moves {hand_m:.2f} m")
+        holders = [k for k in holders if HANDS[k] not in refused]
         for k in holders:
             s, e = extend_hold(evidence[k]["residual"], start, end, config.release_px,
                                config.max_hold_frames)
             active[s:e, k] = True
             local[s:e, k] = evidence[k]["point"]
         grasps.append({"frames": [start, end], "holders": [HANDS[k] for k in holders],
+                       "refused": refused,
                        "evidence": {HANDS[k]: None if ev is None else {
                            "error": float(ev["error"]), "followed_px": float(ev["followed"]),
                            "travel_px": float(ev["travel"])}

@@ -76,6 +76,7 @@ def prepare_human(scene, obs, stage1, config: Config | None = None, body=None
     from arthoi.errors import ArthoiError
     from arthoi.perception.object_view import render_object
     from arthoi.scene.gaussians import read_gaussians_ply
+    from arthoi.stage1.joint_opt import hand_centres
 
     cfg = config or Config()
     cfg.stage2.validate()
@@ -96,8 +97,14 @@ def prepare_human(scene, obs, stage1, config: Config | None = None, body=None
     timings["sdf"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     view = render_object(g, scene.camera, stage1.labels, poses)
-    contacts = find_contacts(obs, scene.camera, g, stage1.labels, poses, cfg.stage2,
+    hands = hand_centres(obs.motion.joints, list(obs.motion.joint_names))
+    contacts = find_contacts(obs, scene.camera, g, stage1.labels, poses, hands, cfg.stage2,
                              full_view=view)
+    for grasp in contacts.grasps:
+        for hand, why in grasp["refused"].items():
+            notes.append(f"frames {grasp['frames'][0]}-{grasp['frames'][1] - 1}: no contact "
+                         f"for the {hand} hand: {why} (the object's motion is not what the "
+                         "hand did)")
     timings["contacts"] = time.perf_counter() - t1
     return Stage2Inputs(body, poses, sdf, view, contacts, notes, timings)
 
