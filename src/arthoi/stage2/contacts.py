@@ -6,14 +6,14 @@ from the image onto the reconstructed object: the pixels where the hand's region
 around its MediaPipe hand keypoints, within the human mask) covers the part's rendered mask,
 or the part pixels nearest the hand when it is hidden, intersected with the part moved by
 P(t) and taken back to the part's frame (median over the grasp). A hand holds the part when
-its keypoints follow that point's projection while the part moves: the point must travel in
-the image well beyond the hand's distance from it (``hold_evidence``). Overlap in the image
-alone is not enough: a hand hanging in front of a door overlaps it without holding it. The
-hand that follows most of the point's motion holds; the other too when it also follows
-closely (a box carried in two hands), unless its held point travels far more than the initial motion's hand does (a
-Stage-I motion the hand did not make). A grasp extends before and after the motion while the
-hand stays at the held point (approach and release). Targets are the held points moved with the part, so they move with
-it. Frames: world; pixels OpenCV.
+its keypoints follow that point's projection while the part moves (``hold_evidence``):
+overlap in the image alone is not enough, a hand hanging in front of a door overlaps it
+without holding it. The hand that follows most of the point's motion holds; the other too
+when it also follows closely (a box carried in two hands); neither when its held point
+travels far more than the initial motion's hand (a Stage-I motion the hand did not make).
+A hold spans the grasp, trimmed where the hand has left the point and extended while it stays
+there (approach and release). Targets are the held points moved with the part. Frames:
+world; pixels OpenCV.
 """
 
 from __future__ import annotations
