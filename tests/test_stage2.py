@@ -157,9 +157,13 @@ def test_holds_extend_while_the_hand_stays_at_the_held_point():
     assert extend_hold(r, 3, 9, 6.0, 1) == (2, 10)
     r[9] = np.nan  # the hand unseen right after: the grasp ends with the motion
     assert extend_hold(r, 3, 9, 6.0, 8) == (2, 9)
-    # A reconstructed motion that goes on after the hand left (11-13): trimmed back to 10.
+    # A reconstructed motion that goes on after the hand left (11-13): trimmed back to 10;
+    # not where the hand is hidden (its keypoints guessed).
     r[9] = 3
     assert extend_hold(r, 3, 14, 6.0, 8) == (2, 11)
+    clear = np.ones(len(r), bool)
+    clear[11:] = False
+    assert extend_hold(r, 3, 14, 6.0, 8, clear) == (2, 14)
 
 
 class _Keypoints:

@@ -708,6 +708,10 @@ class Stage2Config:
     On the standard suite's true articulations the ratio is at most 1.6."""
     hold_travel_slack_m: float = 0.15
     """...(the initial hand's own error)."""
+    hand_clear_confidence: float = 0.5
+    """Hand keypoints at least this confident (their mean) show the hand itself: only there
+    does a hand away from the held point end a hold early (a hidden hand's keypoints are
+    guesses)."""
     release_px: float = 6.0
     """A grasp extends to frames before and after the motion while the hand stays within this
     many pixels more than at the grasp's end of the held point's projection."""
@@ -774,7 +778,7 @@ class Stage2Config:
     torch's setting."""
 
     def validate(self) -> None:
-        for name in ("state_moving_fraction",):
+        for name in ("state_moving_fraction", "hand_clear_confidence"):
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage2.{name} must be in (0, 1), got {getattr(self, name)}")
         for name in ("hand_radius_scale", "hand_min_radius_px", "hold_reach_px",

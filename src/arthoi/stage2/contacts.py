@@ -97,17 +97,21 @@ def hand_regions(keypoints, human_masks: np.ndarray, scale: float, min_radius: f
     return out
 
 
-def hand_centres_2d(keypoints, min_confidence: float = 0.05) -> np.ndarray:
-    """[T, 2, 2] image centre of each hand's keypoints (NaN where none is confident)."""
+def hand_centres_2d(keypoints, min_confidence: float = 0.05
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """[T, 2, 2] image centre of each hand's keypoints (NaN where none is confident) and
+    [T, 2] their mean confidence."""
     T = keypoints.uv.shape[0]
     out = np.full((T, 2, 2), np.nan)
+    confidence = np.zeros((T, 2))
     for k, side in enumerate(HANDS):
         ids = list(_HAND_LANDMARKS[side])
         uv, conf = keypoints.uv[:, ids], keypoints.confidence[:, ids]
         ok = np.isfinite(uv).all(-1) & (conf > min_confidence)
+        confidence[:, k] = np.where(ok, conf, 0.0).mean(1)
         for t in np.nonzero(ok.any(1))[0]:
             out[t, k] = uv[t, ok[t]].mean(0)
-    return out
+    return out, confidence
 
 
 def _runs(x: np.ndarray) -> list[tuple[int, int]]:
@@ -171,11 +175,13 @@ def hold_evidence(camera, poses: np.ndarray, point: np.ndarray, centres: np.ndar
 
 
 def extend_hold(residual: np.ndarray, start: int, end: int, release_px: float,
-                max_frames: int) -> tuple[int, int]:
+                max_frames: int, clear: np.ndarray | None = None) -> tuple[int, int]:
     """The frames a hand holds, from a grasp [start, end) and its residual
-    (``hold_evidence``): first the grasp's ends are trimmed while the hand is more than
-    ``release_px`` beyond its median residual over the grasp (a part whose reconstructed
-    motion drifts on after the hand let go); then the hold grows both ways while the hand
+    (``hold_evidence``): first the grasp's ends are trimmed while the hand is seen clearly
+    (``clear`` [T] bool; every frame when None) more than ``release_px`` beyond its median
+    residual over the grasp (a part whose reconstructed motion drifts on after the hand let
+    go; a hand hidden behind the part, its keypoints guessed, is not evidence that it let
+    go); then the hold grows both ways while the hand
     stays at the held point, its residual at most ``release_px`` above the hold's at that
     end, for at most ``max_frames`` frames each way; a frame where the hand is not seen ends
     it."""
@@ -183,9 +189,10 @@ def extend_hold(residual: np.ndarray, start: int, end: int, release_px: float,
     inside = residual[start:end][np.isfinite(residual[start:end])]
     if len(inside):
         limit = float(np.median(inside)) + release_px
-        while end - start > 1 and not residual[start] <= limit:
+        clear = np.ones(T, bool) if clear is None else clear
+        while end - start > 1 and clear[start] and not residual[start] <= limit:
             start += 1
-        while end - start > 1 and not residual[end - 1] <= limit:
+        while end - start > 1 and clear[end - 1] and not residual[end - 1] <= limit:
             end -= 1
     s, e = start, end
     near = residual[start:start + 3]
@@ -233,7 +240,7 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
     regions = hand_regions(obs.keypoints, obs.human_masks, config.hand_radius_scale,
                            config.hand_min_radius_px)
     pixels = (regions & part_masks[:, None]).reshape(T, 2, -1).sum(-1)
-    centres = hand_centres_2d(obs.keypoints)
+    centres, confidence = hand_centres_2d(obs.keypoints)
     moving = moving_frames(progress(poses, part.means[::max(len(part) // 500, 1)]),
                            config.state_moving_fraction)
     inv = invert_se3(np.asarray(poses, np.float64))
@@ -295,7 +302,8 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
         holders = [k for k in holders if HANDS[k] not in refused]
         for k in holders:
             s, e = extend_hold(evidence[k]["residual"], start, end, config.release_px,
-                               config.max_hold_frames)
+                               config.max_hold_frames,
+                               confidence[:, k] >= config.hand_clear_confidence)
             active[s:e, k] = True
             local[s:e, k] = evidence[k]["point"]
         grasps.append({"frames": [start, end], "holders": [HANDS[k] for k in holders],
