@@ -460,9 +460,9 @@ def test_run_writes_stage2_outputs_without_gt(fridge_run, fridge_scene):
 
 @pytest.mark.slow
 @pytest.mark.xfail(reason="issue 6: Stage II does not yet keep the body as close to the truth "
-                          "as its initial motion (the suite: better on 2 of 12 scenes; this "
-                          "scene, regenerated after the motion solver changed: 12.2 vs 10.8 cm)",
-                   strict=False)
+                          "as its initial motion everywhere (the standard suite on the gt "
+                          "object: better on 13 of 14 scenes; this 32-frame scene on Stage I's "
+                          "object: 11.4 vs 10.8 cm)", strict=False)
 def test_stage2_keeps_the_body_near_the_truth(fridge_run, fridge_scene):
     from arthoi.bench.stage2 import GroundTruth, human_metrics
     from arthoi.body import load_body_model
