@@ -149,21 +149,21 @@ def test_hold_evidence_tells_the_holding_hand_from_one_in_front():
 
 
 def test_holds_extend_while_the_hand_stays_at_the_held_point():
-    from arthoi.stage2.contacts import extend_hold
+    from arthoi.stage2.contacts import hold_span
 
     r = np.array([30, 20, 7, 3, 2, 2, 3, 2, 2, 3, 4, 30, 40, 50], float)
     # The grasp (3-8) grows to 2 (7 px: within 6 of the 2 px at its start) and to 10.
-    assert extend_hold(r, 3, 9, 6.0, 8) == (2, 11)
-    assert extend_hold(r, 3, 9, 6.0, 1) == (2, 10)
+    assert hold_span(r, 3, 9, 6.0, 8) == (2, 11)
+    assert hold_span(r, 3, 9, 6.0, 1) == (2, 10)
     r[9] = np.nan  # the hand unseen right after: the grasp ends with the motion
-    assert extend_hold(r, 3, 9, 6.0, 8) == (2, 9)
+    assert hold_span(r, 3, 9, 6.0, 8) == (2, 9)
     # A reconstructed motion that goes on after the hand left (11-13): trimmed back to 10;
     # not where the hand is hidden (its keypoints guessed).
     r[9] = 3
-    assert extend_hold(r, 3, 14, 6.0, 8) == (2, 11)
+    assert hold_span(r, 3, 14, 6.0, 8) == (2, 11)
     clear = np.ones(len(r), bool)
     clear[11:] = False
-    assert extend_hold(r, 3, 14, 6.0, 8, clear) == (2, 14)
+    assert hold_span(r, 3, 14, 6.0, 8, clear) == (2, 14)
 
 
 class _Keypoints:

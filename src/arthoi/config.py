@@ -695,8 +695,8 @@ class Stage2Config:
     """A hand hidden from view (no pixels of its region on the part) lifts the part pixels
     nearest its keypoints, if they are within this distance."""
     hold_noise_px: float = 2.0
-    """The hand keypoints' own noise (pixels per frame), added to the held point's travel
-    when a hand's following error is measured."""
+    """The hand keypoints' own noise (pixels per frame), added to the held point's image
+    motion in the denominator of a hand's following error."""
     hold_error: float = 0.5
     """A second hand holds too when its following error (the share of the held point's image
     motion it did not follow; 0 follows, 1 stays still) is at most this; the hand that

@@ -155,7 +155,7 @@ def hold_evidence(camera, poses: np.ndarray, point: np.ndarray, centres: np.ndar
 
     Returns a dict: ``error``; ``followed``; ``travel`` (pixels the point's projection moves
     over the grasp); ``residual`` [T] |h - p - o| (inf where the hand is not detected),
-    which ``extend_hold`` uses.
+    which ``hold_span`` uses.
     """
     X = np.einsum("tij,j->ti", poses[:, :3, :3], point) + poses[:, :3, 3]
     uv, _ = camera.project(X)
@@ -174,7 +174,7 @@ def hold_evidence(camera, poses: np.ndarray, point: np.ndarray, centres: np.ndar
             "followed": float((m - r).mean()), "travel": travel, "residual": residual}
 
 
-def extend_hold(residual: np.ndarray, start: int, end: int, release_px: float,
+def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
                 max_frames: int, clear: np.ndarray | None = None) -> tuple[int, int]:
     """The frames a hand holds, from a grasp [start, end) and its residual
     (``hold_evidence``): first the grasp's ends are trimmed while the hand is seen clearly
@@ -301,7 +301,7 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
                                      f"moves {hand_m:.2f} m")
         holders = [k for k in holders if HANDS[k] not in refused]
         for k in holders:
-            s, e = extend_hold(evidence[k]["residual"], start, end, config.release_px,
+            s, e = hold_span(evidence[k]["residual"], start, end, config.release_px,
                                config.max_hold_frames,
                                confidence[:, k] >= config.hand_clear_confidence)
             active[s:e, k] = True
