@@ -95,6 +95,15 @@ def test_grasp_runs_and_moving_frames():
     assert grasp_runs(x, 4) == [(1, 12)]
     s = np.array([0.0, 0.0, 0.0, 0.1, 0.3, 0.5, 0.5, 0.5])
     assert moving_frames(s, 0.01).tolist() == [0, 0, 1, 1, 1, 1, 0, 0]
+    # A door opened over frames 6-16, then a solved state jittering 3 % about it (each step
+    # 6 % of the range): with medians over +-3 frames only the opening moves; a later push
+    # of 10 % (frame 25) moves too.
+    s = np.concatenate([np.zeros(6), np.linspace(0, 1, 11), 1 + 0.03 * (-1) ** np.arange(15)])
+    assert (np.abs(np.diff(s[17:])) > 0.06).all()
+    assert np.nonzero(moving_frames(s, 0.01, 3))[0].tolist() == list(range(5, 18))
+    s[25:] -= 0.1
+    assert np.nonzero(moving_frames(s, 0.01, 3))[0].tolist() == \
+        list(range(5, 18)) + list(range(23, 27))
     P = np.tile(np.eye(4), (3, 1, 1))
     P[1, 0, 3], P[2, 0, 3] = 0.1, 0.25
     assert progress(P, np.zeros((5, 3))).tolist() == pytest.approx([0.0, 0.1, 0.25])

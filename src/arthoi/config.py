@@ -679,8 +679,12 @@ class Stage2Config:
 
     # Contact frames and targets (SPEC §3.3.1-2).
     state_moving_fraction: float = 0.01
-    """A frame is an interaction candidate when the joint state changes by more than this
-    fraction of its range from the previous or to the next frame."""
+    """A frame is an interaction candidate when the median joint state over the next
+    ``moving_window_frames`` frames differs from that over the previous ones by more than this
+    fraction of its range per frame."""
+    moving_window_frames: int = 3
+    """Frames on each side of those medians: the solved state's jitter about a still part
+    (Stage I's fridge_0: ±1.3 deg a frame after the door stops) leaves them alike."""
     hand_radius_scale: float = 1.4
     """The hand's image region: a disk around its keypoints (wrist, pinky, index, thumb) of
     this many times their spread, within the human mask."""
@@ -794,7 +798,7 @@ class Stage2Config:
                      "hold_noise_px", "grasp_gap_frames", "hold_travel_slack_m"):
             if getattr(self, name) < 0:
                 raise ArthoiError(f"stage2.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("min_contact_pixels", "max_lift_pixels",
+        for name in ("min_contact_pixels", "max_lift_pixels", "moving_window_frames",
                      "max_hold_frames", "collision_vertices", "silhouette_vertices"):
             if getattr(self, name) < 1:
                 raise ArthoiError(f"stage2.{name} must be >= 1, got {getattr(self, name)}")

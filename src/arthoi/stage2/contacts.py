@@ -62,17 +62,21 @@ def progress(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.linalg.norm(X - X[:1], axis=-1).mean(1)
 
 
-def moving_frames(states: np.ndarray, fraction: float) -> np.ndarray:
-    """[T] bool: the state changes by more than ``fraction`` of its range from the previous or
-    to the next frame."""
+def moving_frames(states: np.ndarray, fraction: float, half_window: int = 1) -> np.ndarray:
+    """[T] bool: the median state over frames t..t+h differs from that over t-h..t (h =
+    ``half_window``, clipped at the clip's ends) by more than ``fraction`` of the state's
+    range per frame (times h + 1). A solved state jittering about a still part leaves the
+    medians alike; motion, a sudden push included, moves one away from the other."""
     s = np.asarray(states, float)
-    span = float(s.max() - s.min())
-    out = np.zeros(len(s), bool)
+    T = len(s)
+    span = float(s.max() - s.min()) if T else 0.0
+    out = np.zeros(T, bool)
     if span <= 0:
         return out
-    step = np.abs(np.diff(s)) > fraction * span
-    out[1:] |= step
-    out[:-1] |= step
+    h = int(half_window)
+    for t in range(T):
+        before, after = np.median(s[max(t - h, 0):t + 1]), np.median(s[t:t + h + 1])
+        out[t] = abs(after - before) > fraction * span * (h + 1)
     return out
 
 
@@ -242,7 +246,7 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
     pixels = (regions & part_masks[:, None]).reshape(T, 2, -1).sum(-1)
     centres, confidence = hand_centres_2d(obs.keypoints)
     moving = moving_frames(progress(poses, part.means[::max(len(part) // 500, 1)]),
-                           config.state_moving_fraction)
+                           config.state_moving_fraction, config.moving_window_frames)
     inv = invert_se3(np.asarray(poses, np.float64))
     rng = np.random.default_rng(0)
 
