@@ -64,6 +64,10 @@ def test_hand_and_foot_vertices(body):
         wrist = J[body.joint_index(body.hand_joint_names(side)[0])]
         assert 300 < len(hv) < 5000
         assert (V[hv] - wrist).norm(dim=1).max() < 0.25
+        # The palm side is part of the hand and nearer the wrist than the fingertips are.
+        pv = body.palm_vertex_ids(side)
+        assert 0 < len(pv) < len(hv) and np.isin(pv, hv).all()
+        assert (V[pv] - wrist).norm(dim=1).max() < (V[hv] - wrist).norm(dim=1).max()
         fv = body.foot_vertex_ids(side)
         assert V[fv, 2].min() <= V[:, 2].min() + 1e-6  # soles are the lowest vertices
 

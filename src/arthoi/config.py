@@ -726,7 +726,7 @@ class Stage2Config:
     max_lift_pixels: int = 48
     """Contact pixels lifted onto the object per hand and frame (a spread subset)."""
     target_offset_m: float = 0.015
-    """Targets sit this far off the part's surface toward the camera: the nearest hand vertex
+    """Targets sit this far off the part's surface toward the camera: the nearest palm vertex
     is drawn there, so the hand rests on the part rather than sinking into it."""
 
     # The optimisation (SPEC §3.3.3).
@@ -749,9 +749,14 @@ class Stage2Config:
     prior_sigma_m: float = 0.08
     """Scale of the root-position prior."""
     w_contact: float = 20.0
-    """L_k: the nearest hand vertex to its target (squared, in units of ``contact_sigma_m``)."""
+    """L_k: the nearest palm vertex to its target (squared, in units of ``contact_sigma_m``)."""
     contact_sigma_m: float = 0.02
     """Scale of the contact loss."""
+    contact_palm: bool = True
+    """The contact loss draws the nearest vertex of the palm side (wrist, metacarpals, the
+    fingers' first segments) to the target; off: of the whole hand, fingertips included
+    (box_0 on the true object: a fingertip on the target, the hand turned about it, the wrist
+    6 -> 10 cm from the truth)."""
     w_collision: float = 20.0
     """L_c: sum of max(0, delta - sdf) over body vertices, per frame (metres)."""
     collision_margin_m: float = 0.005

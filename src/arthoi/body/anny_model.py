@@ -54,6 +54,10 @@ class AnnyBody(BodyModel):
         return [n for n in self.joint_names
                 if n.endswith(f".{s}") and (n.startswith(("wrist", "finger", "metacarpal")))]
 
+    def palm_joint_names(self, side: str) -> list[str]:
+        return [n for n in self.hand_joint_names(side)
+                if n.startswith(("wrist", "metacarpal")) or n.split(".")[0].endswith("-1")]
+
     def foot_joint_names(self, side: str, all_joints: bool = False) -> list[str]:
         s = _SIDE[side]
         if all_joints:

@@ -99,6 +99,11 @@ class BodyModel(ABC):
         """Joints of one hand (``side`` in {"left", "right"}), wrist first."""
 
     @abstractmethod
+    def palm_joint_names(self, side: str) -> list[str]:
+        """Joints of one hand's palm side that meet what the hand holds: the wrist, the
+        metacarpals (where the model has them) and each finger's first segment."""
+
+    @abstractmethod
     def foot_joint_names(self, side: str, all_joints: bool = False) -> list[str]:
         """[ankle, toe] joints of one foot; every foot and toe joint with ``all_joints``."""
 
@@ -118,6 +123,10 @@ class BodyModel(ABC):
     def hand_vertex_ids(self, side: str) -> np.ndarray:
         """[Vh] vertices dominated by the joints of one hand."""
         return self._vertices_of_joints(self.hand_joint_names(side))
+
+    def palm_vertex_ids(self, side: str) -> np.ndarray:
+        """[Vp] vertices dominated by the palm joints of one hand (a subset of the hand's)."""
+        return self._vertices_of_joints(self.palm_joint_names(side))
 
     def foot_vertex_ids(self, side: str) -> np.ndarray:
         return self._vertices_of_joints(self.foot_joint_names(side, all_joints=True))

@@ -159,6 +159,9 @@ class SmplxBody(BodyModel):
         return [f"{side}_wrist"] + [n for n in self.joint_names
                                     if n.startswith(f"{side}_") and n[-1].isdigit()]
 
+    def palm_joint_names(self, side: str) -> list[str]:
+        return [n for n in self.hand_joint_names(side) if n.endswith(("_wrist", "1"))]
+
     def foot_joint_names(self, side: str, all_joints: bool = False) -> list[str]:
         return [f"{side}_ankle", f"{side}_foot"]
 

@@ -119,7 +119,10 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
     col = np.unique(np.concatenate([rng.choice(nv, min(config.collision_vertices, nv), False),
                                     *hand_ids]))
     sil = rng.choice(nv, min(config.silhouette_vertices, nv), False)
-    groups = [lmap.vertex_ids.numpy(), rig.sole_ids.numpy(), col, sil, *hand_ids]
+    # The palm side meets what the hand holds: drawn to the target, a fingertip or the back of
+    # the hand would let the hand turn about it.
+    touch_ids = [body.palm_vertex_ids(s) for s in HANDS] if config.contact_palm else hand_ids
+    groups = [lmap.vertex_ids.numpy(), rig.sole_ids.numpy(), col, sil, *touch_ids]
     offs = np.cumsum([0] + [len(g) for g in groups])
     sl = [slice(int(a), int(b)) for a, b in zip(offs[:-1], offs[1:])]
     vids = torch.as_tensor(np.concatenate(groups), dtype=torch.long)
