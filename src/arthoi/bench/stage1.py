@@ -107,13 +107,13 @@ def result_metrics(r, scene_dir: Path) -> dict:
 def _table(name: str, rows: list[tuple[str, dict]], cols=None) -> list[str]:
     """Per-scene rows of ``cols`` (key, label, format), then mean / min / max of each."""
     cols = cols or _COLS
-    head = f"{'scene':18s}" + "".join(f"{c[1]:>10s}" for c in cols)
+    head = f"{'scene':18s}" + "".join(f"{c[1]:>11s}" for c in cols)
     lines = [f"== {name}", head, "-" * len(head)]
     for scene, m in rows:
         cells = []
         for key, _, fmt in cols:
             v = m.get(key)
-            cells.append(f"{'-' if v is None else fmt.format(v):>10s}")
+            cells.append(f"{'-' if v is None else fmt.format(v):>11s}")
         lines.append(f"{scene:18s}" + "".join(cells) + (f"  ({m['error'][:60]})"
                                                         if m.get("error") else ""))
     lines.append("-" * len(head))
