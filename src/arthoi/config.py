@@ -366,8 +366,11 @@ class BodyFitConfig:
     """2D weight of the face landmarks (nose, eyes, ears, mouth) relative to the limbs."""
     w_hand: float = 0.3
     """2D weight of the hand landmarks (pinky, index, thumb)."""
-    w_bones: float = 1.0
-    """Weight of the bone directions against MediaPipe's 3D world landmarks."""
+    w_bones: float = 0.3
+    """Weight of the bone directions against MediaPipe's 3D world landmarks. They are off by
+    5-20 deg, mostly about the vertical (a torso leaning in depth that the image cannot
+    refute); chosen on the standard suite's seed-0 scenes (MPJPE mean 12.9 cm at 1.0, 11.8 at
+    0.3, 11.8 without them) and checked on its seed-1 scenes (10.3 -> 9.7 cm)."""
     w_floor_penetration: float = 100.0
     """Weight of landmarks and sole points below the floor (squared metres)."""
     floor_contact: bool = True
