@@ -758,8 +758,8 @@ class Stage2Config:
     contact_palm: bool = True
     """The contact loss draws the nearest vertex of the palm side (wrist, metacarpals, the
     fingers' first segments) to the target; off: of the whole hand, fingertips included
-    (box_0 on the true object: a fingertip on the target, the hand turned about it, the wrist
-    6 -> 10 cm from the truth)."""
+    (box_0 on the true object: a fingertip 8-10 cm from the hand's centre on the target, the
+    hand turned about it)."""
     w_collision: float = 20.0
     """L_c: sum of max(0, delta - sdf) over body vertices, per frame (metres)."""
     collision_margin_m: float = 0.005
