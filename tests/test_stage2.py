@@ -468,10 +468,6 @@ def test_run_writes_stage2_outputs_without_gt(fridge_run, fridge_scene):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue 6: Stage II does not yet keep the body as close to the truth "
-                          "as its initial motion everywhere (the standard suite on the gt "
-                          "object: better on 13 of 14 scenes; this 32-frame scene on Stage I's "
-                          "object: 11.4 vs 10.8 cm)", strict=False)
 def test_stage2_keeps_the_body_near_the_truth(fridge_run, fridge_scene):
     from arthoi.bench.stage2 import GroundTruth, human_metrics
     from arthoi.body import load_body_model
@@ -485,7 +481,8 @@ def test_stage2_keeps_the_body_near_the_truth(fridge_run, fridge_scene):
     limbs = [body.joint_names.index(n) for n in fit_rig(body).limb_joints]
     gt_idx = [gt.joint_names.index(body.joint_names[i]) for i in limbs]
     init_mpjpe = hm.mpjpe_cm(init[:, limbs], gt.joints[:, gt_idx])
-    assert m["mpjpe_cm"] <= init_mpjpe + 0.5
+    # Measured: 9.8 cm against the initial motion's 10.9 (Stage I's object, 32 frames).
+    assert m["mpjpe_cm"] < init_mpjpe
 
 
 def test_orbit_keeps_the_scene_in_view_from_every_side():
