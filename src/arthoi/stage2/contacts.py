@@ -179,16 +179,15 @@ def hold_evidence(camera, poses: np.ndarray, point: np.ndarray, centres: np.ndar
 
 
 def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
-                max_frames: int, clear: np.ndarray | None = None) -> tuple[int, int]:
+              max_frames: int, clear: np.ndarray | None = None) -> tuple[int, int]:
     """The frames a hand holds, from a grasp [start, end) and its residual
     (``hold_evidence``): first the grasp's ends are trimmed while the hand is seen clearly
     (``clear`` [T] bool; every frame when None) more than ``release_px`` beyond its median
     residual over the grasp (a part whose reconstructed motion drifts on after the hand let
     go; a hand hidden behind the part, its keypoints guessed, is not evidence that it let
-    go); then the hold grows both ways while the hand
-    stays at the held point, its residual at most ``release_px`` above the hold's at that
-    end, for at most ``max_frames`` frames each way; a frame where the hand is not seen ends
-    it."""
+    go); then the hold grows both ways while the hand stays at the held point, its residual
+    at most ``release_px`` above the hold's at that end, for at most ``max_frames`` frames
+    each way; a frame where the hand is not seen ends it."""
     T = len(residual)
     inside = residual[start:end][np.isfinite(residual[start:end])]
     if len(inside):
@@ -306,8 +305,8 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
         holders = [k for k in holders if HANDS[k] not in refused]
         for k in holders:
             s, e = hold_span(evidence[k]["residual"], start, end, config.release_px,
-                               config.max_hold_frames,
-                               confidence[:, k] >= config.hand_clear_confidence)
+                             config.max_hold_frames,
+                             confidence[:, k] >= config.hand_clear_confidence)
             active[s:e, k] = True
             local[s:e, k] = evidence[k]["point"]
         grasps.append({"frames": [start, end], "holders": [HANDS[k] for k in holders],
