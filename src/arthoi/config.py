@@ -104,6 +104,15 @@ class TrackConfig:
     ncc_min: float = 0.85
     """Smallest normalised cross-correlation between the warped template and the frame for the
     point to count as visible (below: occluded, e.g. by the arm)."""
+    robust_sigmas: float = 3.0
+    """Refinement and NCC count only the window's pixels whose residual is within this many
+    robust standard deviations (1.4826 · median absolute residual) of the template: pixels of
+    another surface (the background beside an edge, a finger at the window's side) are
+    ignored rather than pulling the warp off the point or sinking its NCC. 0: all pixels
+    (plain least squares)."""
+    robust_floor: float = 0.5
+    """Residual (in units of the normalised patch's standard deviation) below which a pixel
+    always counts: a near-perfect match keeps its whole window."""
     centre_radius: int = 2
     """Half side (px) of the template's centre, which must match on its own too."""
     centre_ncc_min: float = 0.5
@@ -169,6 +178,8 @@ class TrackConfig:
             raise ArthoiError(f"tracks.template_radius must be >= 2, got {self.template_radius}")
         if not 1 <= self.centre_radius <= self.template_radius:
             raise ArthoiError("tracks.centre_radius must be in 1..template_radius")
+        if self.robust_sigmas < 0 or self.robust_floor < 0:
+            raise ArthoiError("tracks.robust_sigmas and robust_floor must be >= 0")
         if self.refine_iterations < 1:
             raise ArthoiError("tracks.refine_iterations must be >= 1")
         if self.fb_threshold_px <= 0 or self.max_refine_shift_px <= 0:

@@ -12,7 +12,9 @@ The default tracker (:func:`track_points`) works per frame step t-1 -> t:
    was seeded on) to frame t with an affine, photometrically normalised inverse-compositional
    Lucas–Kanade. Every frame is aligned to the same template, so errors do not accumulate
    along the chain (no drift), and the affine warp follows a surface that turns or
-   foreshortens (a door swinging open). Once the warp has stretched past
+   foreshortens (a door swinging open). The alignment is robust: pixels of the window whose
+   residual is an outlier (another surface beside an edge, a finger at its side) are left
+   out of each step and of the NCC (``robust_sigmas``). Once the warp has stretched past
    ``reanchor_stretch``, the template is re-taken where the track verifiably is.
 3. *Verify*: the normalised cross-correlation (NCC) of the aligned template must reach
    ``ncc_min``, that of its centre ``centre_ncc_min`` (a flat occluder over the point barely
@@ -474,7 +476,7 @@ def _ncc_map(region: np.ndarray, templ: np.ndarray, planar: bool) -> np.ndarray:
         return np.where(denom > 1e-3, num / denom, np.nan)
 
 
-_TEMPLATE_FIELDS = ("patch", "sd", "hinv", "hinv_shift", "prior", "texture")
+_TEMPLATE_FIELDS = ("patch", "sd", "hinv", "hinv_shift", "prior", "scale", "texture")
 
 
 @dataclass
@@ -501,6 +503,8 @@ class _Templates:
     """[N, 2, 2] the same for translation-only steps."""
     prior: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """[N] weight of the shape prior."""
+    scale: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """[N] the Hessian's scale (trace / 6) that damping and shape prior are relative to."""
     texture: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """[N] RMS grey-level gradient in the patch's weakest direction (grey levels / px)."""
 
@@ -545,7 +549,7 @@ class _Templates:
             + prior[:, None, None] * np.diag([1.0, 1, 1, 1, 0, 0])
         return dict(patch=patch.astype(np.float32), sd=(sd * w).astype(np.float32),
                     hinv=np.linalg.inv(H), hinv_shift=_inv2(H[:, 4:, 4:]), prior=prior,
-                    texture=np.sqrt(np.maximum(lam_min, 0.0)))
+                    scale=scale, texture=np.sqrt(np.maximum(lam_min, 0.0)))
 
     def replace(self, ids: np.ndarray, parts: dict[str, np.ndarray]) -> None:
         for name in _TEMPLATE_FIELDS:
@@ -862,7 +866,8 @@ class _Tracker:
         A_start = A0 @ _inv2(G)
 
         xy, A, ncc, centre = _align(self.images.smooth[t], self.templates, ids, xy0, A_start,
-                                    cfg.refine_iterations, cfg.centre_radius)
+                                    cfg.refine_iterations, cfg.centre_radius,
+                                    cfg.robust_sigmas, cfg.robust_floor)
         sv = np.linalg.svd(A, compute_uv=False)
         stretch = np.maximum(sv[:, 0], 1.0 / np.maximum(sv[:, 1], 1e-9))
         # A surface turns gradually; a warp that jumps has bent the template to fit whatever
@@ -890,9 +895,25 @@ class _Tracker:
         self._set_anchor(ids[renew], np.full(renew.sum(), t))
 
 
+def _inliers(err: np.ndarray, sigmas: float, floor: float) -> np.ndarray:
+    """[n, P] bool: pixels whose residual |err| (normalised patches [n, P]) is within
+    ``sigmas`` robust standard deviations (1.4826 · median |err| of the row) or ``floor``."""
+    a = np.abs(err)
+    sigma = 1.4826 * np.median(a, axis=1, keepdims=True)
+    return a <= np.maximum(sigmas * sigma, floor)
+
+
+def _weighted_ncc(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """NCC [n] of the rows of a and b [n, P] under per-row weights w [n, P] (>= 0)."""
+    w = w / np.maximum(w.sum(1, keepdims=True), 1e-12)
+    a = a - (a * w).sum(1, keepdims=True)
+    b = b - (b * w).sum(1, keepdims=True)
+    return (a * b * w).sum(1) / np.sqrt((a * a * w).sum(1) * (b * b * w).sum(1) + 1e-12)
+
+
 def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A0: np.ndarray,
-           iterations: int, centre_radius: int
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+           iterations: int, centre_radius: int, robust_sigmas: float = 0.0,
+           robust_floor: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Inverse-compositional affine Lucas–Kanade of templates ``ids`` onto img [H, W].
 
     The warp maps a template offset u (query-frame pixels) to c + A u in img. Patches are
@@ -900,6 +921,12 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
     of shading changes. The linear part is held near its start A0 by the templates' quadratic
     shape prior: with one-dimensional texture (wood grain) the data alone leave the warp free
     to wander along the grain.
+    With ``robust_sigmas`` > 0 every step and the final NCC count only the pixels whose
+    residual is within that many robust standard deviations (or ``robust_floor``, in units of
+    the normalised patch): the part of the window that holds another surface (the background
+    beside a door's edge, a finger over the point's neighbourhood) no longer pulls the warp or
+    sinks the NCC of the surface that is there (iteratively reweighted least squares with
+    0/1 weights).
     Returns (c [n, 2], A [n, 2, 2], ncc [n], centre [n]): the NCC over the whole
     (Gaussian-weighted) template, and the NCC over its central (2·centre_radius+1)² pixels
     scaled down by any loss of contrast there relative to the template.
@@ -908,6 +935,11 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
     r = u[:, 0].max()
     patch, sd_w, prior = tpl.patch[ids], tpl.sd[ids], tpl.prior[ids][:, None]
     Hinv, Hinv_t = tpl.hinv[ids], tpl.hinv_shift[ids]
+    robust = robust_sigmas > 0
+    if robust:
+        sd = (sd_w / w[None, None]).astype(np.float64)
+        regular = (tpl.damping * tpl.scale[ids])[:, None, None] * np.eye(6) \
+            + prior[:, :, None] * np.diag([1.0, 1, 1, 1, 0, 0])
     A0inv = _inv2(A0.astype(np.float64))
     c, A = xy0.astype(np.float64).copy(), A0.astype(np.float64).copy()
     # A few translation-only steps first (the start is within a pixel or two, the shape of
@@ -915,7 +947,15 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
     n_shift = max(1, iterations // 3)
     for it in range(iterations):
         cur, _ = _normalise(_sample(img, c[:, None] + u @ A.transpose(0, 2, 1)), w, tpl.residual)
-        b = (sd_w @ (cur - patch)[:, :, None])[..., 0].astype(np.float64)
+        err = cur - patch
+        if robust:
+            # The Hessian of the inlier pixels only (the precomputed one holds all of them).
+            sd_in = sd_w * _inliers(err, robust_sigmas, robust_floor)[:, None, :]
+            b = (sd_in @ err[:, :, None])[..., 0].astype(np.float64)
+            H = np.einsum("nip,njp->nij", sd_in.astype(np.float64), sd) + regular
+            Hinv, Hinv_t = np.linalg.inv(H), _inv2(H[:, 4:, 4:])
+        else:
+            b = (sd_w @ err[:, :, None])[..., 0].astype(np.float64)
         if it < n_shift:
             d = np.zeros((len(c), 6))
             d[:, 4:] = (Hinv_t @ b[:, 4:, None])[..., 0]
@@ -932,7 +972,11 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
             break
     sample = _sample(img, c[:, None] + u @ A.transpose(0, 2, 1))
     cur, _ = _normalise(sample, w, tpl.residual)
-    ncc = (cur * patch) @ w
+    if robust:
+        ncc = _weighted_ncc(cur, patch, w[None] * _inliers(cur - patch, robust_sigmas,
+                                                            robust_floor))
+    else:
+        ncc = (cur * patch) @ w
     # The whole-window NCC ignores a flat occluder over part of the window (it adds no
     # variance); the point's own neighbourhood must still look like the template.
     # Its contrast must survive too: normalising a nearly flat patch would otherwise amplify
