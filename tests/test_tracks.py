@@ -157,6 +157,33 @@ def test_a_soft_shadow_sweeping_over_the_surface_keeps_the_tracks():
     assert kept[False] < kept[True] - 0.05
 
 
+def test_robust_alignment_ignores_another_surface_in_the_window():
+    """A surface shifted by a known sub-pixel step, with another texture (not in the
+    template) over the right quarter of each window: the robust refinement finds the shift
+    and matches what is left; plain least squares is pulled off it and its NCC sinks."""
+    from arthoi.perception.tracks import _align, _Templates
+
+    img0 = _texture(4).astype(np.float32)
+    shift = np.array([0.6, -0.4])
+    img1 = cv2.warpAffine(img0, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]),
+                          (W, H), flags=cv2.INTER_CUBIC)
+    img1[:, 48:] = _texture(5).astype(np.float32)[:, 48:]  # windows span x 39.6-49.6
+    pts = np.stack([np.full(14, 44.0), np.arange(20, 76, 4.0)], 1)
+    tpl = _Templates.empty(5, 1e-2, 0.1, planar=True)
+    tpl.extend(tpl.build(img0, pts))
+    ids, eye = np.arange(len(pts)), np.tile(np.eye(2), (len(pts), 1, 1))
+    truth = pts + shift
+    start = truth + np.array([0.8, 0.5])
+    results = {}
+    for sigmas in (0.0, 3.0):
+        c, _, ncc, _ = _align(img1, tpl, ids, start, eye, 8, 2, sigmas, 0.5)
+        results[sigmas] = (np.linalg.norm(c - truth, axis=1), ncc)
+    err, ncc = results[3.0]
+    assert np.median(err) < 0.15 and np.median(ncc) > 0.95
+    err_plain, ncc_plain = results[0.0]
+    assert np.median(err_plain) > 0.2 and np.median(ncc_plain) < 0.9
+
+
 def test_planar_ncc_map_against_its_definition():
     from arthoi.perception.tracks import _ncc_map
 
