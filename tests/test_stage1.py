@@ -200,6 +200,49 @@ def test_fast_door_is_followed_frame_by_frame():
         assert torch.allclose(smooth_anchor(data, xi, 1), torch.zeros(6))  # frame 0 alone
 
 
+def test_pnp_start_follows_a_door_the_warm_start_loses():
+    """PnP of the tracks alone gives the door's true pose (RANSAC ignores three tracks dragged
+    10 px off; the door's points are coplanar, where EPnP flips the plane), and starting
+    frames from it keeps a door turning 30 degrees a frame on track. (The generated fridge
+    of the end-to-end test is where the warm start alone settled on the wrong edge's hinge,
+    43 degrees off: test_stage1_on_generated_scene_without_gt.)"""
+    import dataclasses
+
+    from arthoi.geometry import rotation_angle
+    from arthoi.stage1.motion import pnp_pose, prepare, solve_frames
+
+    g, labels, cam, x, px, poses, s = _door_tracks("revolute", T=8)
+    s = np.radians([0, 0, 30, 60, 90, 90, 90, 90])
+    poses = np.stack([revolute_pose([0, 0, 1.0], [-0.25, 0, 0], a) for a in s])
+    px = np.stack([cam.project(x @ P[:3, :3].T + P[:3, 3])[0] for P in poses])
+    px = px + np.random.default_rng(4).normal(0, 0.2, px.shape)
+    px[2:, :3] += np.array([10.0, -6.0])  # three tracks dragged off by the arm
+    T = len(poses)
+    frames = np.zeros((T, 96, 96, 3), np.uint8)
+    none = np.zeros((T, 96, 96), bool)
+
+    def data_with(config):
+        return prepare(g, labels, cam, frames, none, none, ~none, x, px,
+                       np.ones((T, len(x)), bool), np.zeros((0, 2), np.int64), config)
+
+    data = data_with(Stage1Config())
+    for t in (2, 4):
+        P = pnp_pose(data, t)
+        assert np.degrees(rotation_angle(P[:3, :3].T @ poses[t, :3, :3])) < 1.0
+        moved = x @ P[:3, :3].T + P[:3, 3]
+        truth = x @ poses[t, :3, :3].T + poses[t, :3, 3]
+        assert np.abs(moved - truth).max() < 0.03  # 1 px is 2.5 cm at the door
+
+    def worst_error_deg(config):
+        fm = solve_frames(data_with(config), with_render=False)
+        err = rotation_angle(np.einsum("tji,tjk->tik", fm.poses[:, :3, :3], poses[:, :3, :3]))
+        return np.degrees(err).max()
+
+    with_pnp = worst_error_deg(Stage1Config())
+    assert with_pnp < 2.0
+    assert with_pnp <= worst_error_deg(dataclasses.replace(Stage1Config(), pnp_start=False)) + 0.5
+
+
 def test_track_residuals_single_out_a_track_the_motion_does_not_explain():
     """Tracks of the door under its true motion reproject within their 0.2 px noise; one that
     followed something else (a static point the door swung over) is off by its detour."""

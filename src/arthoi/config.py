@@ -104,12 +104,14 @@ class TrackConfig:
     ncc_min: float = 0.85
     """Smallest normalised cross-correlation between the warped template and the frame for the
     point to count as visible (below: occluded, e.g. by the arm)."""
-    robust_sigmas: float = 3.0
-    """Refinement and NCC count only the window's pixels whose residual is within this many
-    robust standard deviations (1.4826 · median absolute residual) of the template: pixels of
-    another surface (the background beside an edge, a finger at the window's side) are
-    ignored rather than pulling the warp off the point or sinking its NCC. 0: all pixels
-    (plain least squares)."""
+    robust_sigmas: float = 0.0
+    """When > 0, refinement and NCC count only the window's pixels whose residual is within
+    this many robust standard deviations (1.4826 · median absolute residual) of the template:
+    pixels of another surface (the background beside an edge, a finger at the window's side)
+    are ignored rather than pulling the warp off the point or sinking its NCC. 0 (default):
+    all pixels (plain least squares). 3 keeps more tracks on the standard suite (survival
+    61.7 → 65.6 %, docs/bench_perception.md, session 11) but Stage I on the 32-frame test
+    fridge then misses the door's rotation by 43°: opt-in until that is understood."""
     robust_floor: float = 0.5
     """Residual (in units of the normalised patch's standard deviation) below which a pixel
     always counts: a near-perfect match keeps its whole window."""
@@ -580,6 +582,13 @@ class Stage1Config:
     """Noise scale of its translation change between frames."""
     track_iterations: int = 25
     """L-BFGS steps per frame on the render-free terms (tracks, binding, smoothness)."""
+    pnp_start: bool = True
+    """Also start each frame's solve from the pose PnP finds for its tracks alone (RANSAC) and
+    keep the lower loss: a part that turns fast leaves the warm start's basin."""
+    pnp_min_tracks: int = 6
+    """...with at least this many visible tracks and RANSAC inliers..."""
+    pnp_reprojection_px: float = 2.0
+    """...the inliers being within this reprojection error (pixels)."""
     later_tracks: bool = True
     """Also use tracks seeded after frame 0 that land on the moving part (lifted at their
     seed frame with the first motion): a part seen edge-on in frame 0 turns into view."""
@@ -658,13 +667,16 @@ class Stage1Config:
         for name in ("visibility_tolerance_m", "track_sigma", "track_robust", "rgb_sigma",
                      "coupling_prior_sigma_m", "coupling_contact_sigma_m",
                      "silhouette_sigma", "binding_sigma_m", "smooth_sigma_rad",
-                     "smooth_sigma_m", "render_lr", "joint_lr", "prismatic_max_rotation_deg"):
+                     "smooth_sigma_m", "render_lr", "joint_lr", "prismatic_max_rotation_deg",
+                     "pnp_reprojection_px"):
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage1.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_rec", "w_binding", "w_tracks", "w_smooth", "w_coupling_body",
                      "w_coupling_prior", "w_coupling_contact", "coupling_contact_margin_px"):
             if getattr(self, name) < 0:
                 raise ArthoiError(f"stage1.{name} must be >= 0, got {getattr(self, name)}")
+        if self.pnp_min_tracks < 4:
+            raise ArthoiError(f"stage1.pnp_min_tracks must be >= 4, got {self.pnp_min_tracks}")
         for name in ("vote_frames", "label_neighbours", "max_binding_pairs", "render_max_side",
                      "joint_render_frames"):
             if getattr(self, name) < 1:

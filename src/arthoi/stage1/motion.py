@@ -380,6 +380,35 @@ def frame_loss(data: MotionData, t: int, xi: torch.Tensor, anchor: torch.Tensor,
     return total, {k: float(v.detach()) for k, v in terms.items()}
 
 
+def pnp_pose(data: MotionData, t: int, min_tracks: int = 6,
+             reprojection_px: float = 2.0) -> np.ndarray | None:
+    """The part's motion P_t [4, 4] (world to world, as :func:`pose_matrices`) at frame t from
+    its visible tracks alone: RANSAC PnP (SQPnP, then refined on the inliers) of their frame-0
+    world points ``track_x`` against their frame-t pixels, T_cw P_t being the camera pose PnP
+    finds. None with fewer than ``min_tracks`` tracks or inliers (within
+    ``reprojection_px``)."""
+    import cv2
+
+    vis = data.track_vis[t].numpy()
+    if vis.sum() < min_tracks:
+        return None
+    X = data.track_x.numpy()[vis].astype(np.float64)
+    uv = data.track_px[t].numpy()[vis].astype(np.float64)
+    K = data.K_full.double().numpy()
+    # SQPnP: a door's tracks are nearly coplanar, where EPnP and P3P flip the plane.
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(X, uv, K, None, iterationsCount=200,
+                                                 reprojectionError=reprojection_px,
+                                                 flags=cv2.SOLVEPNP_SQPNP)
+    if not ok or inliers is None or len(inliers) < min_tracks:
+        return None
+    idx = inliers[:, 0]
+    rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], K, None, rvec, tvec)
+    M = np.eye(4)
+    M[:3, :3] = cv2.Rodrigues(rvec)[0]
+    M[:3, 3] = tvec[:, 0]
+    return np.linalg.inv(data.T_cw.double().numpy()) @ M
+
+
 def _lbfgs(loss_fn, x: torch.Tensor, iterations: int) -> torch.Tensor:
     x = x.clone().requires_grad_()
     opt = torch.optim.LBFGS([x], lr=1.0, max_iter=iterations, history_size=20,
@@ -442,8 +471,23 @@ def solve_frames(data: MotionData, with_render: bool = True,
                                         dtype=torch.float32)
         x = guess
         if c.track_iterations:
-            x = _lbfgs(lambda p: frame_loss(data, t, p, anchor, False, coupling)[0], x,
-                       c.track_iterations)
+            def lf(p):
+                return frame_loss(data, t, p, anchor, False, coupling)[0]
+
+            x = _lbfgs(lf, x, c.track_iterations)
+            # The warm start follows a slow part; one that turns 10° a frame leaves its basin
+            # (the fridge door's first motion settled on the wrong edge's hinge). A start from
+            # the tracks alone is tried too, and the lower loss kept.
+            pose = pnp_pose(data, t, c.pnp_min_tracks, c.pnp_reprojection_px) \
+                if c.pnp_start and c.use_tracking else None
+            if pose is not None:
+                alt = guess.clone()
+                alt[:6] = torch.as_tensor(xi_from_pose(pose, data.centre.double().numpy()),
+                                          dtype=torch.float32)
+                alt = _lbfgs(lf, alt, c.track_iterations)
+                with torch.no_grad():
+                    if float(lf(alt)) < float(lf(x)):
+                        x = alt
         rendered = with_render and (render_frames is None or bool(render_frames[t]))
         if rendered and c.use_rendering and c.render_iterations:
             x = x.clone().requires_grad_()
