@@ -104,14 +104,12 @@ class TrackConfig:
     ncc_min: float = 0.85
     """Smallest normalised cross-correlation between the warped template and the frame for the
     point to count as visible (below: occluded, e.g. by the arm)."""
-    robust_sigmas: float = 0.0
-    """When > 0, refinement and NCC count only the window's pixels whose residual is within
-    this many robust standard deviations (1.4826 · median absolute residual) of the template:
-    pixels of another surface (the background beside an edge, a finger at the window's side)
-    are ignored rather than pulling the warp off the point or sinking its NCC. 0 (default):
-    all pixels (plain least squares). 3 keeps more tracks on the standard suite (survival
-    61.7 → 65.6 %, docs/bench_perception.md, session 11) but Stage I on the 32-frame test
-    fridge then misses the door's rotation by 43°: opt-in until that is understood."""
+    robust_sigmas: float = 3.0
+    """Refinement and NCC count only the window's pixels whose residual is within this many
+    robust standard deviations (1.4826 · median absolute residual) of the template: pixels of
+    another surface (the background beside an edge, a finger at the window's side) are
+    ignored rather than pulling the warp off the point or sinking its NCC. 0: all pixels
+    (plain least squares)."""
     robust_floor: float = 0.5
     """Residual (in units of the normalised patch's standard deviation) below which a pixel
     always counts: a near-perfect match keeps its whole window."""

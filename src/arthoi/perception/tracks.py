@@ -12,9 +12,9 @@ The default tracker (:func:`track_points`) works per frame step t-1 -> t:
    was seeded on) to frame t with an affine, photometrically normalised inverse-compositional
    Lucas–Kanade. Every frame is aligned to the same template, so errors do not accumulate
    along the chain (no drift), and the affine warp follows a surface that turns or
-   foreshortens (a door swinging open). Optionally (``robust_sigmas``) the alignment is
-   robust: pixels of the window whose residual is an outlier (another surface beside an edge,
-   a finger at its side) are left out of each step and of the NCC. Once the warp has stretched past
+   foreshortens (a door swinging open). The alignment is robust: pixels of the window whose
+   residual is an outlier (another surface beside an edge, a finger at its side) are left
+   out of each step and of the NCC (``robust_sigmas``). Once the warp has stretched past
    ``reanchor_stretch``, the template is re-taken where the track verifiably is.
 3. *Verify*: the normalised cross-correlation (NCC) of the aligned template must reach
    ``ncc_min``, that of its centre ``centre_ncc_min`` (a flat occluder over the point barely
