@@ -396,13 +396,16 @@ def pnp_pose(data: MotionData, t: int, min_tracks: int = 6,
     uv = data.track_px[t].numpy()[vis].astype(np.float64)
     K = data.K_full.double().numpy()
     # SQPnP: a door's tracks are nearly coplanar, where EPnP and P3P flip the plane.
-    ok, rvec, tvec, inliers = cv2.solvePnPRansac(X, uv, K, None, iterationsCount=200,
-                                                 reprojectionError=reprojection_px,
-                                                 flags=cv2.SOLVEPNP_SQPNP)
-    if not ok or inliers is None or len(inliers) < min_tracks:
+    try:
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(X, uv, K, None, iterationsCount=200,
+                                                     reprojectionError=reprojection_px,
+                                                     flags=cv2.SOLVEPNP_SQPNP)
+        if not ok or inliers is None or len(inliers) < min_tracks:
+            return None
+        idx = inliers[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], K, None, rvec, tvec)
+    except cv2.error:  # degenerate point sets (all on a line)
         return None
-    idx = inliers[:, 0]
-    rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], K, None, rvec, tvec)
     M = np.eye(4)
     M[:3, :3] = cv2.Rodrigues(rvec)[0]
     M[:3, 3] = tvec[:, 0]
