@@ -953,7 +953,10 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
             sd_in = sd_w * _inliers(err, robust_sigmas, robust_floor)[:, None, :]
             b = (sd_in @ err[:, :, None])[..., 0].astype(np.float64)
             H = np.einsum("nip,njp->nij", sd_in.astype(np.float64), sd) + regular
-            Hinv, Hinv_t = np.linalg.inv(H), _inv2(H[:, 4:, 4:])
+            if it < n_shift:
+                Hinv_t = _inv2(H[:, 4:, 4:])
+            else:
+                Hinv = np.linalg.inv(H)
         else:
             b = (sd_w @ err[:, :, None])[..., 0].astype(np.float64)
         if it < n_shift:
