@@ -176,12 +176,59 @@ def test_robust_alignment_ignores_another_surface_in_the_window():
     start = truth + np.array([0.8, 0.5])
     results = {}
     for sigmas in (0.0, 3.0):
-        c, _, ncc, _ = _align(img1, tpl, ids, start, eye, 8, 2, sigmas, 0.5)
+        c, _, ncc, _, _ = _align(img1, tpl, ids, start, eye, 8, 2, sigmas, 0.5)
         results[sigmas] = (np.linalg.norm(c - truth, axis=1), ncc)
     err, ncc = results[3.0]
     assert np.median(err) < 0.15 and np.median(ncc) > 0.95
     err_plain, ncc_plain = results[0.0]
     assert np.median(err_plain) > 0.2 and np.median(ncc_plain) < 0.9
+
+
+def test_known_occluder_is_left_out_of_the_alignment():
+    """A shifted surface with a foreign texture (an arm) beside and above the point, over more
+    than half of each window: the outliers are the majority, so the robust rule alone locks
+    onto the arm; with the arm's mask given, the rest of the window finds the shift, and
+    ``seen`` reports the share of the window that counted."""
+    from arthoi.perception.masks import grow_masks
+    from arthoi.perception.tracks import _align, _Templates
+
+    img0 = _texture(4).astype(np.float32)
+    shift = np.array([0.6, -0.4])
+    img1 = cv2.warpAffine(img0, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]),
+                          (W, H), flags=cv2.INTER_CUBIC)
+    pts = np.stack([np.full(6, 44.0), np.arange(14, 86, 12.0)], 1)  # windows apart
+    arm = np.zeros((H, W), bool)
+    arm[:, 47:] = True
+    for y in pts[:, 1].astype(int):
+        arm[y - 6:y - 1] = True
+    img1[arm] = _texture(5).astype(np.float32)[arm]
+    occluder = grow_masks(arm, 1).astype(np.float32)
+    tpl = _Templates.empty(5, 1e-2, 0.1, planar=True)
+    tpl.extend(tpl.build(img0, pts))
+    ids, eye = np.arange(len(pts)), np.tile(np.eye(2), (len(pts), 1, 1))
+    truth = pts + shift
+    start = truth + np.array([0.8, 0.5])
+    c, _, ncc, _, seen = _align(img1, tpl, ids, start, eye, 8, 2, 3.0, 0.5, occluder)
+    assert np.median(np.linalg.norm(c - truth, axis=1)) < 0.15 and np.median(ncc) > 0.9
+    assert np.all((seen > 0.25) & (seen < 0.5))
+    c, _, ncc, _, seen = _align(img1, tpl, ids, start, eye, 8, 2, 3.0, 0.5)
+    assert np.median(np.linalg.norm(c - truth, axis=1)) > 1.0 and np.allclose(seen, 1.0)
+
+
+def test_tracks_on_a_known_occluder_are_not_visible(moving_clip):
+    """A band of the frame declared occluded on frames 3-5: the tracks under it are not
+    visible there, and are followed again afterwards."""
+    frames, flow = moving_clip
+    T, H_, W_ = frames.shape[:3]
+    occ = np.zeros((T, H_, W_), bool)
+    occ[3:6, :, :W_ // 2] = True
+    q0 = np.array([[20.0, 40.0], [70.0, 40.0]])
+    tracks = track_points(frames, np.concatenate([np.zeros((2, 1)), q0], 1),
+                          config=TrackConfig(reseed_every=0), occluders=occ)
+    assert not tracks.visible[3:6, 0].any() and tracks.visible[:, 1].all()
+    assert tracks.visible[6:, 0].all()
+    with pytest.raises(ShapeError):
+        track_points(frames, np.concatenate([np.zeros((2, 1)), q0], 1), occluders=occ[0])
 
 
 def test_planar_ncc_map_against_its_definition():

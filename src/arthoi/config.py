@@ -113,6 +113,18 @@ class TrackConfig:
     robust_floor: float = 0.5
     """Residual (in units of the normalised patch's standard deviation) below which a pixel
     always counts: a near-perfect match keeps its whole window."""
+    person_occludes: bool = False
+    """Give the person's masks to the tracker as known occluders (``occluder_margin_px``,
+    ``min_unoccluded``). Off by default: with the ground-truth masks it lifts precision
+    (0.927 -> 0.935 on the standard suite) and leaves survival as it is, but MediaPipe's
+    masks, which overlap the object beside the person, cost survival on three scenes
+    (docs/bench_perception.md, session 12). For imported (accurate) person masks."""
+    occluder_margin_px: int = 1
+    """The known occluder masks given to the tracker (the person) are grown by this many
+    pixels: their soft edge and the segmentation's error belong to them."""
+    min_unoccluded: float = 0.5
+    """Share of a template's (Gaussian-weighted) window that must be off the occluders for the
+    point to be verified at all; its own pixel must be off them too (else it is occluded)."""
     centre_radius: int = 2
     """Half side (px) of the template's centre, which must match on its own too."""
     centre_ncc_min: float = 0.5
@@ -180,6 +192,9 @@ class TrackConfig:
             raise ArthoiError("tracks.centre_radius must be in 1..template_radius")
         if self.robust_sigmas < 0 or self.robust_floor < 0:
             raise ArthoiError("tracks.robust_sigmas and robust_floor must be >= 0")
+        if self.occluder_margin_px < 0 or not 0 < self.min_unoccluded <= 1:
+            raise ArthoiError("tracks.occluder_margin_px must be >= 0 and min_unoccluded "
+                              "in (0, 1]")
         if self.refine_iterations < 1:
             raise ArthoiError("tracks.refine_iterations must be >= 1")
         if self.fb_threshold_px <= 0 or self.max_refine_shift_px <= 0:

@@ -118,8 +118,10 @@ def observe(scene: Scene, config: Config | None = None, use_cache: bool = True,
 
     # Seed on the object, off the person; re-seeds too (the arm sweeps over the object).
     region = object_mask[None] & ~hm
-    tracks = cached(root, "tracks", cache_key(video_key, cfg.tracks, region),
-                    timed("tracks", lambda: run_tracker(frames, cfg.tracks, mask=region)),
+    occluders = hm if cfg.tracks.person_occludes and hm.any() else None
+    tracks = cached(root, "tracks", cache_key(video_key, cfg.tracks, region, occluders),
+                    timed("tracks", lambda: run_tracker(frames, cfg.tracks, mask=region,
+                                                        occluders=occluders)),
                     lambda r, p: r.save(p), Tracks.load, use_cache)
 
     keypoints = motion = None

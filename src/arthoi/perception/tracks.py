@@ -14,13 +14,16 @@ The default tracker (:func:`track_points`) works per frame step t-1 -> t:
    along the chain (no drift), and the affine warp follows a surface that turns or
    foreshortens (a door swinging open). The alignment is robust: pixels of the window whose
    residual is an outlier (another surface beside an edge, a finger at its side) are left
-   out of each step and of the NCC (``robust_sigmas``). Once the warp has stretched past
+   out of each step and of the NCC (``robust_sigmas``), and so are the pixels of known
+   occluders (the person's mask, when given). Once the warp has stretched past
    ``reanchor_stretch``, the template is re-taken where the track verifiably is.
 3. *Verify*: the normalised cross-correlation (NCC) of the aligned template must reach
    ``ncc_min``, that of its centre ``centre_ncc_min`` (a flat occluder over the point barely
    lowers the whole-window NCC), the warp may not jump, and at least
    ``coherence_min_agree`` neighbour tracks must agree with the position (a track that slid
-   onto the hand moves unlike its surface). Otherwise the point is occluded, or lost.
+   onto the hand moves unlike its surface). A point on a known occluder, or whose window
+   is mostly covered by one (``min_unoccluded``), is occluded. Otherwise the point is
+   occluded, or lost.
 4. *Re-acquire* lost tracks: their position is predicted from the visible neighbour tracks
    (each carries the offset to it with its own affine warp) and, separately, carried along
    the dense DIS optical flow; the warped template is refined from the first and searched
@@ -288,18 +291,21 @@ def _visibility_probability(path: Path, vis: np.ndarray) -> np.ndarray:
 # The default tracker
 
 
-def run_tracker(frames: np.ndarray, config: TrackConfig, mask: np.ndarray | None = None) -> Tracks:
+def run_tracker(frames: np.ndarray, config: TrackConfig, mask: np.ndarray | None = None,
+                occluders: np.ndarray | None = None) -> Tracks:
     """Tracks for a clip with the configured backend: the default tracker on a grid (restricted
-    to ``mask``), or the CoTracker file ``config.cotracker_path`` checked against the clip."""
+    to ``mask``, aware of ``occluders``), or the CoTracker file ``config.cotracker_path``
+    checked against the clip."""
     config.validate()
     if config.backend == "cotracker":
         return load_cotracker(config.cotracker_path, num_frames=len(frames))
-    return track_points(frames, mask=mask, config=config)
+    return track_points(frames, mask=mask, config=config, occluders=occluders)
 
 
 def track_points(frames: np.ndarray, queries: np.ndarray | None = None,
                  grid_step: int | None = None, mask: np.ndarray | None = None,
-                 config: TrackConfig | None = None) -> Tracks:
+                 config: TrackConfig | None = None,
+                 occluders: np.ndarray | None = None) -> Tracks:
     """Track points through a whole clip (weight-free, OpenCV; see the module docstring).
 
     Args:
@@ -313,6 +319,10 @@ def track_points(frames: np.ndarray, queries: np.ndarray | None = None,
             the object region minus the person to keep re-seeds off the arm). Ignored with
             explicit queries.
         config: tracker settings (default ``TrackConfig()``).
+        occluders: [T, H, W] bool, pixels of each frame known to be covered by something in
+            front of the tracked surfaces (the person's mask); grown by
+            ``config.occluder_margin_px``, they are left out of every template comparison,
+            and a point on them is not visible.
 
     Returns:
         Tracks with xy [T, N, 2], visible [T, N], query_frame [N], confidence [T, N].
@@ -327,7 +337,11 @@ def track_points(frames: np.ndarray, queries: np.ndarray | None = None,
     step = int(grid_step or cfg.grid_step)
     if step < 1:
         raise ShapeError("grid_step", ">= 1", (step,))
-    images = _Images.from_frames(frames, cfg)
+    if occluders is not None:
+        occluders = np.asarray(occluders, bool)
+        if occluders.shape != (T, H, W):
+            raise ShapeError("occluders", f"[{T}, {H}, {W}] bool", occluders.shape)
+    images = _Images.from_frames(frames, cfg, occluders)
     tracker = _Tracker(images, cfg)
 
     if queries is None:
@@ -391,10 +405,15 @@ class _Images:
     refinement."""
     shading_invariant: bool = False
     """Whether patches are compared with a planar shading term removed."""
+    occluder: np.ndarray | None = None
+    """[T, H, W] float32, 1 on known occluders (grown), 0 elsewhere; None: none known."""
 
     @classmethod
-    def from_frames(cls, frames: np.ndarray, cfg: TrackConfig) -> _Images:
+    def from_frames(cls, frames: np.ndarray, cfg: TrackConfig,
+                    occluders: np.ndarray | None = None) -> _Images:
         import cv2
+
+        from arthoi.perception.masks import grow_masks
 
         gray = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames])
         level = gray.astype(np.float32)
@@ -405,7 +424,16 @@ class _Images:
         sigma = cfg.smooth_sigma
         smooth = np.stack([cv2.GaussianBlur(g, (0, 0), sigma) if sigma > 0 else g
                            for g in level])
-        return cls(gray, smooth, cfg.shading_invariant)
+        occ = None
+        if occluders is not None and occluders.any():
+            occ = grow_masks(occluders, cfg.occluder_margin_px).astype(np.float32)
+        return cls(gray, smooth, cfg.shading_invariant, occ)
+
+    def unoccluded(self, t: int, pts: np.ndarray) -> np.ndarray:
+        """[...] bool: points pts [..., 2] (x, y) of frame t off the known occluders."""
+        if self.occluder is None:
+            return np.ones(pts.shape[:-1], bool)
+        return _sample(self.occluder[t], pts) < 0.5
 
 
 def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -442,12 +470,32 @@ def _normalise(patch: np.ndarray, w: np.ndarray,
     return centred / std[:, None], std
 
 
+def _shading_basis(offsets: np.ndarray, planar: bool) -> np.ndarray:
+    """[k, P] what a comparison ignores over template offsets [P, 2]: a constant, or with
+    ``planar`` a plane a + b x + c y."""
+    B = np.ones((1, len(offsets)))
+    if planar:
+        B = np.concatenate([B, offsets.T / max(float(np.abs(offsets).max()), 1.0)])
+    return B
+
+
+def _normalise_rows(patch: np.ndarray, w: np.ndarray, basis: np.ndarray) -> np.ndarray:
+    """Patches [n, P] less their least-squares fit by ``basis`` [k, P] and scaled to unit
+    variance, each under its own weights w [n, P] (>= 0): :func:`_normalise` over the pixels
+    a row counts."""
+    BW = basis[None] * w[:, None]                                          # [n, k, P]
+    G = BW @ basis.T + 1e-9 * np.eye(len(basis))                           # [n, k, k]
+    coef = np.linalg.solve(G, (BW @ patch[:, :, None].astype(np.float64)))[..., 0]
+    centred = patch - coef @ basis
+    wn = w / np.maximum(w.sum(1, keepdims=True), 1e-12)
+    std = np.sqrt((np.square(centred) * wn).sum(1)) + 1e-6
+    return centred / std[:, None]
+
+
 def _shading_residual(offsets: np.ndarray, w: np.ndarray, planar: bool) -> np.ndarray:
     """[P, P] matrix R: R p is patch p [P] less its weighted (w [P]) least-squares fit by a
     constant, or with ``planar`` by a plane a + b x + c y over the template offsets [P, 2]."""
-    B = np.ones((1, len(w)))
-    if planar:
-        B = np.concatenate([B, offsets.T / max(float(np.abs(offsets).max()), 1.0)])
+    B = _shading_basis(offsets, planar)
     BW = B * w
     return np.eye(len(w)) - B.T @ np.linalg.solve(BW @ B.T, BW)
 
@@ -476,7 +524,8 @@ def _ncc_map(region: np.ndarray, templ: np.ndarray, planar: bool) -> np.ndarray:
         return np.where(denom > 1e-3, num / denom, np.nan)
 
 
-_TEMPLATE_FIELDS = ("patch", "sd", "hinv", "hinv_shift", "prior", "scale", "texture")
+_TEMPLATE_FIELDS = ("patch", "sd", "hinv", "hinv_shift", "prior", "scale", "texture",
+                    "support")
 
 
 @dataclass
@@ -492,6 +541,8 @@ class _Templates:
     shape_prior: float
     residual: np.ndarray
     """[P, P] what of a patch is compared (:func:`_shading_residual`)."""
+    basis: np.ndarray
+    """[k, P] what of a patch is ignored (:func:`_shading_basis`)."""
     patch: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     """[N, P] normalised template."""
     sd: np.ndarray = field(default_factory=lambda: np.zeros((0, 6, 0), np.float32))
@@ -507,6 +558,9 @@ class _Templates:
     """[N] the Hessian's scale (trace / 6) that damping and shape prior are relative to."""
     texture: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """[N] RMS grey-level gradient in the patch's weakest direction (grey levels / px)."""
+    support: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
+    """[N, P] bool, the template's pixels off the known occluders on its frame (what of it
+    is the tracked surface)."""
 
     @classmethod
     def empty(cls, radius: int, damping: float, shape_prior: float,
@@ -515,15 +569,18 @@ class _Templates:
         offsets = np.stack([ox.ravel(), oy.ravel()], 1).astype(np.float64)
         w = np.exp(-(offsets ** 2).sum(1) / (2 * (0.55 * radius) ** 2))
         w = w / w.sum()
-        return cls(offsets, w, damping, shape_prior, _shading_residual(offsets, w, planar))
+        return cls(offsets, w, damping, shape_prior, _shading_residual(offsets, w, planar),
+                   _shading_basis(offsets, planar))
 
     def centre_weights(self, radius: int) -> np.ndarray:
         """[P] uniform weights (sum 1) on the template's central (2·radius+1)² pixels."""
         w = (np.abs(self.offsets) <= radius).all(1).astype(np.float64)
         return w / w.sum()
 
-    def build(self, img: np.ndarray, xy: np.ndarray) -> dict[str, np.ndarray]:
-        """Template arrays (``_TEMPLATE_FIELDS``) for points xy [n, 2] of img [H, W]."""
+    def build(self, img: np.ndarray, xy: np.ndarray,
+              support: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Template arrays (``_TEMPLATE_FIELDS``) for points xy [n, 2] of img [H, W];
+        ``support`` [n, P] bool: its pixels off the occluders (default all)."""
         r = int(self.offsets[:, 0].max())
         n = len(xy)
         ey, ex = np.mgrid[-r - 1:r + 2, -r - 1:r + 2]
@@ -547,9 +604,11 @@ class _Templates:
         prior = self.shape_prior * scale
         H = H + (self.damping * scale)[:, None, None] * np.eye(6) \
             + prior[:, None, None] * np.diag([1.0, 1, 1, 1, 0, 0])
+        if support is None:
+            support = np.ones((n, len(w)), bool)
         return dict(patch=patch.astype(np.float32), sd=(sd * w).astype(np.float32),
                     hinv=np.linalg.inv(H), hinv_shift=_inv2(H[:, 4:, 4:]), prior=prior,
-                    scale=scale, texture=np.sqrt(np.maximum(lam_min, 0.0)))
+                    scale=scale, texture=np.sqrt(np.maximum(lam_min, 0.0)), support=support)
 
     def replace(self, ids: np.ndarray, parts: dict[str, np.ndarray]) -> None:
         for name in _TEMPLATE_FIELDS:
@@ -562,6 +621,8 @@ class _Templates:
                 old = old.reshape(-1, len(self.offsets))
             elif name == "sd":
                 old = old.reshape(-1, 6, len(self.offsets))
+            elif name == "support":
+                old = old.reshape(-1, len(self.offsets))
             setattr(self, name, np.concatenate([old, parts[name]]))
 
 
@@ -600,7 +661,7 @@ class _Tracker:
         built, keep = [], []
         for t in np.unique(queries[:, 0]).astype(int):
             sel = np.flatnonzero(queries[:, 0] == t)
-            parts = self.templates.build(self.images.smooth[t], queries[sel, 1:])
+            parts = self._build(t, queries[sel, 1:])
             ok = parts["texture"] >= self.cfg.min_texture if min_texture \
                 else np.ones(len(sel), bool)
             built.append({k: v[ok] for k, v in parts.items()})
@@ -678,12 +739,17 @@ class _Tracker:
                 self._step_lost(lost, lg, tp, t)
             last_good[active] = np.where(self.visible[t, act], t, last_good[active])
 
+    def _build(self, t: int, xy: np.ndarray) -> dict[str, np.ndarray]:
+        """Templates of points xy [n, 2] on frame t, their occluded pixels marked."""
+        support = self.images.unoccluded(t, xy[:, None] + self.templates.offsets[None])
+        return self.templates.build(self.images.smooth[t], xy, support)
+
     def _set_anchor(self, ids: np.ndarray, frames: np.ndarray) -> None:
         """Make frame ``frames[k]`` the template frame of track ``ids[k]``."""
         for t in np.unique(frames):
             sel = ids[frames == t]
             xy = self.xy[t, sel]
-            self.templates.replace(sel, self.templates.build(self.images.smooth[t], xy))
+            self.templates.replace(sel, self._build(t, xy))
             self.anchor[sel] = t
             self.anchor_xy[sel] = xy
             self.anchor_G[sel] = self.affine[t, sel]
@@ -865,9 +931,10 @@ class _Tracker:
         G = self.anchor_G[ids]
         A_start = A0 @ _inv2(G)
 
-        xy, A, ncc, centre = _align(self.images.smooth[t], self.templates, ids, xy0, A_start,
-                                    cfg.refine_iterations, cfg.centre_radius,
-                                    cfg.robust_sigmas, cfg.robust_floor)
+        occ = None if self.images.occluder is None else self.images.occluder[t]
+        xy, A, ncc, centre, seen = _align(self.images.smooth[t], self.templates, ids, xy0,
+                                          A_start, cfg.refine_iterations, cfg.centre_radius,
+                                          cfg.robust_sigmas, cfg.robust_floor, occ)
         sv = np.linalg.svd(A, compute_uv=False)
         stretch = np.maximum(sv[:, 0], 1.0 / np.maximum(sv[:, 1], 1e-9))
         # A surface turns gradually; a warp that jumps has bent the template to fit whatever
@@ -875,7 +942,8 @@ class _Tracker:
         change = np.linalg.norm(A @ _inv2(A_start) - np.eye(2), ord=2, axis=(1, 2))
         ok = (ncc >= cfg.ncc_min) & (centre >= cfg.centre_ncc_min) & self._inside(xy) \
             & (stretch <= cfg.max_affine_stretch) & (change <= cfg.max_shape_change) \
-            & (np.linalg.norm(xy - xy0, axis=1) <= cfg.max_refine_shift_px)
+            & (np.linalg.norm(xy - xy0, axis=1) <= cfg.max_refine_shift_px) \
+            & (seen >= cfg.min_unoccluded) & self.images.unoccluded(t, xy)
         self.xy[t, ids[ok]] = xy[ok]
         self.affine[t, ids[ok]] = A[ok] @ G[ok]
         self.visible[t, ids[ok]] = True
@@ -895,12 +963,22 @@ class _Tracker:
         self._set_anchor(ids[renew], np.full(renew.sum(), t))
 
 
-def _inliers(err: np.ndarray, sigmas: float, floor: float) -> np.ndarray:
+def _inliers(err: np.ndarray, sigmas: float, floor: float,
+             among: np.ndarray | None = None) -> np.ndarray:
     """[n, P] bool: pixels whose residual |err| (normalised patches [n, P]) is within
-    ``sigmas`` robust standard deviations (1.4826 · median |err| of the row) or ``floor``."""
+    ``sigmas`` robust standard deviations (1.4826 · median |err| of the row) or ``floor``;
+    with ``among`` [n, P] bool the median is over those pixels only."""
     a = np.abs(err)
-    sigma = 1.4826 * np.median(a, axis=1, keepdims=True)
-    return a <= np.maximum(sigmas * sigma, floor)
+    if among is None:
+        med = np.median(a, axis=1, keepdims=True)
+    else:
+        srt = np.sort(np.where(among, a, np.inf), axis=1)
+        m = np.maximum(among.sum(1), 1)
+        lo, hi = (m - 1) // 2, m // 2
+        rows = np.arange(len(a))
+        med = (0.5 * (srt[rows, lo] + srt[rows, hi]))[:, None]
+        med = np.where(np.isfinite(med), med, 0.0)
+    return a <= np.maximum(sigmas * 1.4826 * med, floor)
 
 
 def _weighted_ncc(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -913,7 +991,8 @@ def _weighted_ncc(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A0: np.ndarray,
            iterations: int, centre_radius: int, robust_sigmas: float = 0.0,
-           robust_floor: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+           robust_floor: float = 0.5, occluder: np.ndarray | None = None,
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Inverse-compositional affine Lucas–Kanade of templates ``ids`` onto img [H, W].
 
     The warp maps a template offset u (query-frame pixels) to c + A u in img. Patches are
@@ -926,17 +1005,21 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
     the normalised patch): the part of the window that holds another surface (the background
     beside a door's edge, a finger over the point's neighbourhood) no longer pulls the warp or
     sinks the NCC of the surface that is there (iteratively reweighted least squares with
-    0/1 weights).
-    Returns (c [n, 2], A [n, 2, 2], ncc [n], centre [n]): the NCC over the whole
-    (Gaussian-weighted) template, and the NCC over its central (2·centre_radius+1)² pixels
-    scaled down by any loss of contrast there relative to the template.
+    0/1 weights). The pixels on ``occluder`` [H, W] (float, 1 on an occluder) where the
+    warp puts them, and those off the template's ``support``, never count.
+    Returns (c [n, 2], A [n, 2, 2], ncc [n], centre [n], seen [n]): the NCC over the whole
+    (Gaussian-weighted) template, the NCC over its central (2·centre_radius+1)² pixels
+    scaled down by any loss of contrast there relative to the template, and the window's
+    weight that counted, i.e. off the occluders (1: all of it).
     """
     u, w = tpl.offsets, tpl.weights
     r = u[:, 0].max()
     patch, sd_w, prior = tpl.patch[ids], tpl.sd[ids], tpl.prior[ids][:, None]
     Hinv, Hinv_t = tpl.hinv[ids], tpl.hinv_shift[ids]
+    support = tpl.support[ids]
+    masked = occluder is not None or not support.all()
     robust = robust_sigmas > 0
-    if robust:
+    if robust or masked:
         sd = (sd_w / w[None, None]).astype(np.float64)
         regular = (tpl.damping * tpl.scale[ids])[:, None, None] * np.eye(6) \
             + prior[:, :, None] * np.diag([1.0, 1, 1, 1, 0, 0])
@@ -945,12 +1028,29 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
     # A few translation-only steps first (the start is within a pixel or two, the shape of
     # the warp is already close): the affine terms join once the patch overlaps its match.
     n_shift = max(1, iterations // 3)
+
+    def unoccluded(pts):
+        return support if occluder is None else support & (_sample(occluder, pts) < 0.5)
+
+    def counted(err, keep):
+        return keep & _inliers(err, robust_sigmas, robust_floor, keep) if robust else keep
+
+    def compare(pts):
+        """(current patch, template, unoccluded pixels), normalised over those pixels."""
+        sample = _sample(img, pts)
+        if not masked:
+            return _normalise(sample, w, tpl.residual)[0], patch, support
+        vis = unoccluded(pts)
+        return (_normalise_rows(sample, w * vis, tpl.basis),
+                _normalise_rows(patch, w * vis, tpl.basis), vis)
+
     for it in range(iterations):
-        cur, _ = _normalise(_sample(img, c[:, None] + u @ A.transpose(0, 2, 1)), w, tpl.residual)
-        err = cur - patch
-        if robust:
-            # The Hessian of the inlier pixels only (the precomputed one holds all of them).
-            sd_in = sd_w * _inliers(err, robust_sigmas, robust_floor)[:, None, :]
+        pts = c[:, None] + u @ A.transpose(0, 2, 1)
+        cur, ref, vis = compare(pts)
+        err = cur - ref
+        if robust or masked:
+            # The Hessian of the counted pixels only (the precomputed one holds all of them).
+            sd_in = sd_w * counted(err, vis)[:, None, :]
             b = (sd_in @ err[:, :, None])[..., 0].astype(np.float64)
             H = np.einsum("nip,njp->nij", sd_in.astype(np.float64), sd) + regular
             if it < n_shift:
@@ -973,11 +1073,10 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
         c = c - (A @ d[:, 4:, None])[..., 0]
         if it >= n_shift and np.abs(d).max() < 1e-3:
             break
-    sample = _sample(img, c[:, None] + u @ A.transpose(0, 2, 1))
-    cur, _ = _normalise(sample, w, tpl.residual)
-    if robust:
-        ncc = _weighted_ncc(cur, patch, w[None] * _inliers(cur - patch, robust_sigmas,
-                                                            robust_floor))
+    cur, ref, vis = compare(c[:, None] + u @ A.transpose(0, 2, 1))
+    seen = vis @ w
+    if robust or masked:
+        ncc = _weighted_ncc(cur, ref, w[None] * counted(cur - ref, vis))
     else:
         ncc = (cur * patch) @ w
     # The whole-window NCC ignores a flat occluder over part of the window (it adds no
@@ -987,9 +1086,9 @@ def _align(img: np.ndarray, tpl: _Templates, ids: np.ndarray, xy0: np.ndarray, A
     # centre contrast is measured in units of its whole-window std, and so is the image's.)
     wc = tpl.centre_weights(centre_radius)
     cur_c, std_c = _normalise(cur, wc)
-    tpl_c, tpl_std_c = _normalise(patch, wc)
+    tpl_c, tpl_std_c = _normalise(ref, wc)
     centre = (cur_c * tpl_c) @ wc * np.minimum(1.0, std_c / tpl_std_c)
-    return c, A, ncc, centre
+    return c, A, ncc, centre, seen
 
 
 def _inv2(M: np.ndarray) -> np.ndarray:
