@@ -615,3 +615,56 @@ def test_binding_keeps_only_quasi_static_pairs():
     assert len(pairs) and labels[pairs[:, 0]].all() and not labels[pairs[:, 1]].any()
     # The far "hinge" pixel (15 cm from the axis) moves too much to bind.
     assert g.means[pairs[:, 0], 0].max() < 0.02
+
+
+def test_chain_minimum_matches_brute_force():
+    """Viterbi over one candidate per frame finds the same minimum as trying every path."""
+    import itertools
+
+    from arthoi.stage1.joint import _chain_minimum
+
+    rng = np.random.default_rng(3)
+    T, K, w = 5, 4, 7.0
+    cand = np.cumsum(rng.normal(0, 0.3, (T, K)), 0)
+    unary = rng.uniform(0, 1, (T, K))
+
+    def cost(path):
+        s = cand[np.arange(T), list(path)]
+        return unary[np.arange(T), list(path)].sum() + w * (np.diff(s) ** 2).sum()
+
+    best = min(itertools.product(range(K), repeat=T), key=cost)
+    got = _chain_minimum(cand, unary, w)
+    assert np.isclose(cost(got), cost(best)) and tuple(got) == best
+
+
+def test_state_search_recovers_states_the_gradient_left_off():
+    """The door's states set 6 degrees wrong (alternately either side) on the true hinge: the
+    search along the joint, by the rendering loss alone (no track is seen; the clip's 12
+    degree steps are far beyond lambda_s's noise scale, so it is weighed low), puts every
+    frame back within a degree; off, it leaves the joint as it is."""
+    import dataclasses
+
+    from arthoi.stage1.joint import search_states, with_states
+    from arthoi.stage1.motion import prepare
+
+    g, labels, cam, x, poses, frames, region = _rendered_door_clip()
+    T = len(poses)
+    truth = np.radians(np.linspace(0, 60, T))
+    zeros = np.zeros(region.shape, bool)
+    cfg = dataclasses.replace(Stage1Config(), state_search_steps=9, state_search_deg=8.0,
+                              w_smooth=1e-4)
+    data = prepare(g, labels, cam, frames, zeros, zeros, region, x,
+                   np.zeros((T, len(x), 2)), np.zeros((T, len(x)), bool),
+                   np.zeros((0, 2), np.int64), cfg, mask_frames=np.zeros(T, bool))
+    wrong = truth + np.radians(6.0) * (-1.0) ** np.arange(T)
+    wrong[0] = 0.0
+    joint = with_states(Joint("revolute", np.array([0, 0, 1.0]), np.array([-0.25, 0, 0]),
+                              wrong, poses, {}, {}), wrong)
+    moved = np.arange(T) > 0
+    found = search_states(data, joint, moved)
+    assert np.degrees(np.abs(found.states - truth)).max() < 1.0
+    assert np.allclose(found.extra["state_search"]["before"], wrong)
+    assert np.allclose(found.poses[-1], poses[-1], atol=0.02)
+    off = search_states(dataclasses.replace(data, config=dataclasses.replace(
+        cfg, state_search_steps=0)), joint, moved)
+    assert off is joint

@@ -68,6 +68,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
+    from arthoi.config import load_config
+
     if args.what == "generate":
         from arthoi.bench.generate import run_generate_bench
 
@@ -82,14 +84,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from arthoi.bench.stage1 import run_stage1_bench
 
         return run_stage1_bench(args.suite, ablations=args.ablations, json_path=args.json,
-                                categories=args.categories,
-                                scenes_dir=args.scenes)
+                                categories=args.categories, scenes_dir=args.scenes,
+                                config=load_config(args.config))
     if args.what == "stage2":
         from arthoi.bench.stage2 import run_stage2_bench
 
         return run_stage2_bench(args.suite, ablations=args.ablations, json_path=args.json,
                                 scenes_dir=args.scenes, categories=args.categories,
-                                object_source=args.object)
+                                object_source=args.object, config=load_config(args.config))
     if args.what == "perception":
         from arthoi.bench.perception import run_perception_bench
 
@@ -149,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "articulation (Stage II alone)")
     b.add_argument("--scenes", help="perception, stage1, stage2: folder of the suite's generated scenes "
                                     "(default bench-scenes/SUITE; made once, then reused)")
+    b.add_argument("--config", help="stage1, stage2: a config file (as for run) that every "
+                                    "variant starts from")
     b.set_defaults(func=_cmd_bench)
     return p
 

@@ -657,6 +657,14 @@ class Stage1Config:
     """Frames rendered per such step (a different spread each step)."""
     joint_lr: float = 0.003
     """Adam step of the joint parameters."""
+    state_search_steps: int = 9
+    """After the joint's refinement, each frame's state is searched along the joint on a grid
+    of this many candidates (0: off), all frames chosen together with the smoothness term
+    (``stage1.joint.search_states``)..."""
+    state_search_deg: float = 8.0
+    """...spanning this much either side of the refined state (hinges)..."""
+    state_search_m: float = 0.03
+    """...or this (slides, metres)."""
 
     def validate(self) -> None:
         if self.num_threads < 0:
@@ -696,6 +704,11 @@ class Stage1Config:
                 raise ArthoiError(f"stage1.{name} must be >= 1, got {getattr(self, name)}")
         if self.smooth_order not in (1, 2):
             raise ArthoiError(f"stage1.smooth_order must be 1 or 2, got {self.smooth_order}")
+        if self.state_search_steps != 0 and self.state_search_steps < 3:
+            raise ArthoiError("stage1.state_search_steps must be 0 (off) or >= 3, got "
+                              f"{self.state_search_steps}")
+        if not (self.state_search_deg > 0 and self.state_search_m > 0):
+            raise ArthoiError("stage1.state_search_deg and state_search_m must be > 0")
         for name in ("track_iterations", "render_iterations", "joint_iterations",
                      "human_margin_px"):
             if getattr(self, name) < 0:

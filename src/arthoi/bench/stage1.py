@@ -89,7 +89,8 @@ def evaluate(scene_dir: Path, obs, config, scene=None) -> dict:
 
 def result_metrics(r, scene_dir: Path) -> dict:
     """SPEC §4 object metrics of a Stage-I result against the scene's gt (also those of the
-    per-frame motion before the joint fit and of the first, label-free motion)."""
+    per-frame motion before the joint fit, of the joint before its state search and of the
+    first, label-free motion)."""
     from arthoi.metrics.articulation import articulation_metrics
 
     gt, gt_labels = gt_articulation(scene_dir)
@@ -98,6 +99,14 @@ def result_metrics(r, scene_dir: Path) -> dict:
     m = articulation_metrics(pred, gt, r.labels, gt_labels)
     per_frame = articulation_metrics({**pred, "part_poses": r.frame_motion.poses}, gt)
     m["per_frame_rotation_error_deg"] = per_frame["rotation_error_deg"]
+    searched = r.joint.extra.get("state_search")
+    if searched:
+        from arthoi.stage1.joint import with_states
+
+        before = with_states(r.joint, np.asarray(searched["before"]))
+        m["unsearched_rotation_error_deg"] = articulation_metrics(
+            {**pred, "states": before.states, "part_poses": before.poses},
+            gt)["rotation_error_deg"]
     if r.first_poses is not None:
         m["first_rotation_error_deg"] = articulation_metrics(
             {**pred, "part_poses": r.first_poses}, gt)["rotation_error_deg"]
@@ -144,7 +153,7 @@ def summarise(rows: list[tuple[str, dict]], cols=None) -> dict:
 
 def run_stage1_bench(suite_name: str, ablations: bool = False, json_path: str | None = None,
                      scenes_dir: str | None = None, categories: list[str] | None = None,
-                     log=print) -> int:
+                     config=None, log=print) -> int:
     from arthoi.bench.suites import ensure_scenes, get_suite, scene_name
     from arthoi.config import Config
     from arthoi.perception.observe import observe
@@ -159,7 +168,7 @@ def run_stage1_bench(suite_name: str, ablations: bool = False, json_path: str | 
             continue
         name = scene_name(category, seed)
         scene = load_scene(path)
-        base = Config()
+        base = copy.deepcopy(config) if config is not None else Config()
         obs = observe(scene, base)
         for v, changes in variants.items():
             if changes.get("joint_optimisation") and obs.motion is None:

@@ -156,7 +156,7 @@ def gt_object(scene_dir: Path):
 
 def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | None = None,
                      scenes_dir: str | None = None, categories: list[str] | None = None,
-                     object_source: str = "stage1", log=print) -> int:
+                     object_source: str = "stage1", config=None, log=print) -> int:
     """``object_source`` "stage1": Stage II on Stage I's reconstruction (the pipeline);
     "gt": on the ground-truth articulation (a diagnostic of Stage II alone; no single-stage
     baseline, which needs Stage I)."""
@@ -182,7 +182,7 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
             continue
         name = scene_name(category, seed)
         scene = load_scene(path)
-        base = Config()
+        base = copy.deepcopy(config) if config is not None else Config()
         obs = observe(scene, base)
         if obs.motion is None:
             log(f"{name:18s} no person: skipped")

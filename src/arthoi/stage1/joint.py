@@ -359,5 +359,92 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
     return out
 
 
+def with_states(joint: Joint, states: np.ndarray) -> Joint:
+    make = revolute_pose if joint.type == "revolute" else (
+        lambda a, _p, st: prismatic_pose(a, st))
+    poses = np.stack([make(joint.axis, joint.pivot, st) for st in states])
+    return Joint(joint.type, joint.axis, joint.pivot, np.asarray(states, np.float64), poses,
+                 joint.residual, dict(joint.extra))
+
+
+@torch.no_grad()
+def _state_costs(data: MotionData, joint: Joint, t: int, cand: np.ndarray,
+                 rendered: bool) -> np.ndarray:
+    """The per-frame objective (tracks, binding and, when ``rendered``, rendering) at frame t
+    with the part at each joint state of ``cand`` [K]. Returns [K]."""
+    c = data.config
+    u = torch.as_tensor(joint.axis, dtype=torch.float32)
+    p = torch.as_tensor(joint.pivot, dtype=torch.float32)
+    R, tr = _joint_poses(joint.type, u, p, torch.as_tensor(cand, dtype=torch.float32))
+    out = np.zeros(len(cand))
+    for k in range(len(cand)):
+        v = torch.zeros(())
+        if c.use_tracking and c.w_tracks > 0:
+            v = v + c.w_tracks * track_loss(data, t, R[k], tr[k])
+        if c.use_binding and c.w_binding > 0 and len(data.pairs):
+            v = v + c.w_binding * binding_loss(data, R[k], tr[k])
+        if rendered:
+            v = v + c.w_rec * render_loss(data, t, R[k], tr[k])
+        out[k] = float(v)
+    return out
+
+
+def _chain_minimum(cand: np.ndarray, unary: np.ndarray, weight: float) -> np.ndarray:
+    """The exact minimiser over one candidate per frame (cand, unary [T, K]) of
+    sum_t unary[t, k_t] + weight * sum_t (cand[t, k_t] - cand[t-1, k_t-1])^2 (Viterbi).
+    Returns the chosen index per frame [T]."""
+    T = len(cand)
+    acc = unary[0].copy()
+    back = np.zeros(cand.shape, np.int64)
+    for t in range(1, T):
+        step = acc[None, :] + weight * (cand[t][:, None] - cand[t - 1][None, :]) ** 2
+        back[t] = step.argmin(1)
+        acc = unary[t] + step.min(1)
+    k = np.empty(T, np.int64)
+    k[-1] = int(acc.argmin())
+    for t in range(T - 1, 0, -1):
+        k[t - 1] = back[t, k[t]]
+    return k
+
+
+def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
+    """Re-choose every frame's joint state along the fitted axis by exhaustive 1-D search.
+
+    Gradient steps on the rendering loss stall where it is flat or has a nearer local minimum
+    (a door edge-on, a lid half hidden); along the joint a frame's state is one number, so
+    the whole per-frame objective (tracks, binding, and rendering on the ``moved`` [T] frames)
+    can be evaluated on a grid around the current state (``state_search_deg`` or
+    ``state_search_m`` either side, ``state_search_steps`` candidates), and the states of all
+    frames chosen together with the smoothness term exactly (:func:`_chain_minimum`). Two
+    finer grids around that choice (spacing a half and a quarter of the coarse one) then set
+    the value within an eighth of a coarse step. Frame 0
+    stays at state 0. Free joints and ``state_search_steps`` = 0 return the joint as it is.
+    """
+    c = data.config
+    T = data.num_frames
+    if joint.type == "free" or c.state_search_steps == 0 or T < 2:
+        return joint
+    half = np.deg2rad(c.state_search_deg) if joint.type == "revolute" else c.state_search_m
+    sigma = c.smooth_sigma_rad if joint.type == "revolute" else c.smooth_sigma_m
+    weight = smooth_weight(data) / sigma ** 2
+    rendered = moved.copy() & (c.use_rendering and c.w_rec > 0)
+    states = joint.states.copy()
+    step = 2 * half / (c.state_search_steps - 1)
+    # The coarse grid, then two of 5 candidates at half and a quarter of its spacing.
+    for offsets in (np.linspace(-half, half, c.state_search_steps),
+                    np.linspace(-step, step, 5), np.linspace(-step, step, 5) / 2):
+        cand = states[:, None] + offsets[None, :]
+        cand[0] = 0.0
+        unary = np.zeros(cand.shape)
+        for t in range(1, T):
+            unary[t] = _state_costs(data, joint, t, cand[t], bool(rendered[t]))
+        k = _chain_minimum(cand, unary, weight)
+        states = cand[np.arange(T), k]
+    out = with_states(joint, states)
+    out.extra["state_search"] = {"before": joint.states.tolist()}
+    return out
+
+
 __all__ = ["ArticulationError", "Joint", "choose_joint", "fit_prismatic", "fit_revolute",
-           "free_joint", "refine_joint", "select_joint", "track_error_px"]
+           "free_joint", "refine_joint", "search_states", "select_joint", "track_error_px",
+           "with_states"]

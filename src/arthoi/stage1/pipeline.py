@@ -25,7 +25,8 @@ from arthoi.config import Config
 from arthoi.errors import ArthoiError
 from arthoi.runtime import torch_threads
 from arthoi.scene.format import Scene
-from arthoi.stage1.joint import ArticulationError, Joint, refine_joint, select_joint
+from arthoi.stage1.joint import (ArticulationError, Joint, refine_joint, search_states,
+                                 select_joint)
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
 from arthoi.stage1.motion import (FrameMotion, keep_tracks, prepare, solve_frames,
@@ -350,6 +351,9 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     joint, evidence = select_joint(data, motion.poses, g.means[labels], whole, moved, c)
     joint = refine_joint(data, joint, moved, coupling, motion.coupled)
     lap("joint")
+    if coupling is None:  # the single-stage baseline keeps its coupled states
+        joint = search_states(data, joint, moved)
+        lap("state_search")
     stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),
              "unexplained_tracks": n_outliers, "tracks_on_part": on_part,
              "later_tracks": n_later,
