@@ -187,7 +187,8 @@ def run_stage1_bench(suite_name: str, ablations: bool = False, json_path: str | 
     if json_path:
         from arthoi.io import write_json
 
-        write_json(json_path, {"suite": suite_name, "variants": {
+        write_json(json_path, {"suite": suite_name,
+                               "config": (config or Config()).to_dict(), "variants": {
             v: {"scenes": {n: m for n, m in rows}, "summary": summarise(rows)}
             for v, rows in results.items()}})
     return 0

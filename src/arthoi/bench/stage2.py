@@ -231,7 +231,8 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
     if json_path:
         from arthoi.io import write_json
 
-        write_json(json_path, {"suite": suite_name, "object": object_source, "variants": {
+        write_json(json_path, {"suite": suite_name, "object": object_source,
+                               "config": (config or Config()).to_dict(), "variants": {
             v: {"scenes": {n: m for n, m in rows}, "summary": summarise(rows, _COLS)}
             for v, rows in results.items()}})
     return 0
