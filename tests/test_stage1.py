@@ -122,7 +122,7 @@ def test_joint_type_is_chosen_by_the_tracks(kind):
     up to 8 degrees, compensated in translation at the part's centre) still give the right
     joint once each joint is fitted to all frames' tracks."""
     from arthoi.geometry import rotation_angle
-    from arthoi.stage1.joint import object_axes, select_joint, track_error_px
+    from arthoi.stage1.joint import select_joint, track_error_px
     from arthoi.stage1.motion import prepare
 
     g, labels, cam, x, px, poses, s = _door_tracks(kind)
@@ -149,15 +149,6 @@ def test_joint_type_is_chosen_by_the_tracks(kind):
     assert axis_direction_error_deg(joint.axis, np.array(true_axis)) < limit
     err = rotation_angle(np.einsum("tji,tjk->tik", joint.poses[:, :3, :3], poses[:, :3, :3]))
     assert np.degrees(err).mean() < 2.0 and np.degrees(err).max() < 5.0
-    # Along the object's own axes the direction is exact, and a hinge sits on the door's edge.
-    axes = object_axes(g.means)
-    held, ev = select_joint(data, noisy, g.means[labels], False, np.ones(T, bool), axes=axes)
-    assert held.type == kind and ev["axis_prior"][kind]["used"], ev
-    assert axis_direction_error_deg(held.axis, np.array(true_axis)) < 0.5
-    assert track_error_px(data, held) < 0.5
-    if kind == "revolute":
-        assert axis_position_error_m(held.axis, held.pivot, np.array(true_axis),
-                                     np.array([-0.25, 0, 0])) < 0.01
     # A motion no joint explains (the tracks jump about) is refused.
     wild = px + rng.normal(0, 15.0, px.shape)
     wild[0] = px[0]
@@ -677,17 +668,3 @@ def test_state_search_recovers_states_the_gradient_left_off():
     off = search_states(dataclasses.replace(data, config=dataclasses.replace(
         cfg, state_search_steps=0)), joint, moved)
     assert off is joint
-
-
-def test_object_axes_follow_the_footprint():
-    """A box turned 30 degrees about the vertical: its axes are the vertical and its sides."""
-    from arthoi.stage1.joint import object_axes
-
-    rng = np.random.default_rng(0)
-    box = rng.uniform([-0.4, -0.2, 0], [0.4, 0.2, 0.9], (500, 3))
-    yaw = axis_angle_matrix(np.array([0, 0, 1.0]), np.radians(30))
-    axes = object_axes(box @ yaw.T)
-    assert np.allclose(axes @ axes.T, np.eye(3), atol=1e-6)
-    assert np.allclose(axes[0], [0, 0, 1])
-    sides = yaw[:, :2].T  # the box's own x and y in the world
-    assert np.abs(axes[1:] @ sides.T).max(1).min() > 1 - 1e-4

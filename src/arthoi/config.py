@@ -642,12 +642,6 @@ class Stage1Config:
     revolute_margin_px: float = 0.3
     """A hinge must reproject the part's tracks better than a slide by this (median, px) to
     be chosen for a part that barely turns (a far-off pivot imitates a slide)."""
-    axis_prior: bool = True
-    """Also fit each joint type along the object's own axes (vertical and its footprint's
-    sides; a hinge at an edge of the part) and prefer that fit (``stage1.joint.select_joint``)
-    unless the free one reprojects the tracks better by more than..."""
-    axis_prior_margin_px: float = 0.3
-    """...this (median, px)."""
     max_track_error_px: float = 4.0
     """Fitted to every frame's tracks, the better joint must leave them within this median
     reprojection error (px); beyond it no one joint explains the motion (error)."""
@@ -699,8 +693,7 @@ class Stage1Config:
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage1.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_rec", "w_binding", "w_tracks", "w_smooth", "w_coupling_body",
-                     "w_coupling_prior", "w_coupling_contact", "coupling_contact_margin_px",
-                     "axis_prior_margin_px"):
+                     "w_coupling_prior", "w_coupling_contact", "coupling_contact_margin_px"):
             if getattr(self, name) < 0:
                 raise ArthoiError(f"stage1.{name} must be >= 0, got {getattr(self, name)}")
         if self.pnp_min_tracks < 4:

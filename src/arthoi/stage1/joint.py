@@ -113,14 +113,11 @@ def fit_revolute(poses: np.ndarray, pts: np.ndarray, axis: np.ndarray | None = N
     return Joint("revolute", axis, pivot, theta, model)
 
 
-def fit_prismatic(poses: np.ndarray, pts: np.ndarray, axis: np.ndarray | None = None) -> Joint:
-    """A slide fitted to per-frame poses [T, 4, 4]: its direction the principal one of the
-    part centre's travel (or the given one), the distances that travel's components."""
+def fit_prismatic(poses: np.ndarray, pts: np.ndarray) -> Joint:
     centre = pts.mean(0)
     d = np.einsum("tij,j->ti", poses[:, :3, :3], centre) + poses[:, :3, 3] - centre
-    if axis is None:
-        axis = np.linalg.eigh(d.T @ d)[1][:, -1]
-    axis = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    w, V = np.linalg.eigh(d.T @ d)
+    axis = V[:, -1]
     dist = d @ axis
     axis, dist = _signed(axis, dist)
     model = np.stack([prismatic_pose(axis, s) for s in dist])
@@ -193,46 +190,9 @@ def _hinge_directions(pts: np.ndarray) -> list[np.ndarray]:
     return [np.array([0.0, 0.0, 1.0])] + [np.array([V[0, k], V[1, k], 0.0]) for k in (1, 0)]
 
 
-def object_axes(means: np.ndarray) -> np.ndarray:
-    """The object's own axes [3, 3] (rows, world, z up): vertical, and the sides of the
-    smallest rectangle around its footprint (the Gaussians' means [N, 3]). A man-made
-    object's hinges and slides lie along them: a door turns about a vertical edge, a lid
-    about a horizontal one, a drawer slides straight out."""
-    import cv2
-
-    angle = np.deg2rad(cv2.minAreaRect(np.ascontiguousarray(means[:, :2], np.float32))[2])
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[0.0, 0.0, 1.0], [c, s, 0.0], [-s, c, 0.0]])
-
-
-def axis_prior_starts(poses: np.ndarray, pts: np.ndarray, axes: np.ndarray,
-                      share: float = 0.02) -> list[tuple[str, Joint]]:
-    """Joints whose direction is one of the object's ``axes`` [3, 3] (:func:`object_axes`),
-    fitted to the per-frame poses [T, 4, 4] of the part (points pts [M, 3]): a slide along
-    each, and a hinge along each at each of the four edges of the part's extent across it
-    (its ``share`` and 1 - ``share`` quantiles: a door hinges at an edge, not through its
-    middle). Each is marked ``extra["axis_prior"]`` so that refinement keeps its direction."""
-    out = []
-    for k, u in enumerate(axes):
-        o1, o2 = axes[(k + 1) % 3], axes[(k + 2) % 3]
-        along = float((pts @ u).mean())
-        rev = fit_revolute(poses, pts, u)
-        for a in np.quantile(pts @ o1, [share, 1 - share]):
-            for b in np.quantile(pts @ o2, [share, 1 - share]):
-                pivot = along * u + a * o1 + b * o2
-                j = with_states(Joint("revolute", rev.axis, pivot, rev.states, rev.poses),
-                                rev.states)
-                j.extra["axis_prior"] = k
-                out.append(("revolute", j))
-        pri = fit_prismatic(poses, pts, u)
-        pri.extra["axis_prior"] = k
-        out.append(("prismatic", pri))
-    return out
-
-
 def select_joint(data: MotionData, poses: np.ndarray, pts: np.ndarray, whole_object: bool,
-                 moved: np.ndarray, config: Stage1Config = Stage1Config(),
-                 axes: np.ndarray | None = None) -> tuple[Joint, dict]:
+                 moved: np.ndarray, config: Stage1Config = Stage1Config()
+                 ) -> tuple[Joint, dict]:
     """The joint type chosen by how well each joint, fitted in its own parameters to every
     frame's tracks at once, reprojects them (the evidence per-frame poses give is weak: one
     view leaves each frame's pose ambiguous between rotation and translation, a joint over
@@ -242,12 +202,6 @@ def select_joint(data: MotionData, poses: np.ndarray, pts: np.ndarray, whole_obj
     ``revolute_margin_px`` (a hinge whose pivot is far away imitates a slide), or when the
     per-frame motion turns too much to slide. Returns the (unrefined-by-rendering) joint and
     the evidence, which adds each type's median track error.
-
-    With the object's own ``axes`` [3, 3] (:func:`object_axes`; ``axis_prior``), each type is
-    also fitted along them (:func:`axis_prior_starts`, the direction held), and such a joint
-    is preferred to the free one of its type unless that reprojects the tracks better by
-    more than ``axis_prior_margin_px``: one view leaves the direction of a hinge on a few
-    tracks poorly determined, and a sub-pixel gain does not outweigh the prior.
 
     Raises:
         ArticulationError: even the better joint leaves the tracks more than
@@ -263,22 +217,11 @@ def select_joint(data: MotionData, poses: np.ndarray, pts: np.ndarray, whole_obj
     starts = [("revolute", fit_revolute(poses, pts))]
     starts += [("revolute", fit_revolute(poses, pts, a)) for a in _hinge_directions(pts)]
     starts.append(("prismatic", fit_prismatic(poses, pts)))
-    use_prior = config.axis_prior and axes is not None
-    if use_prior:
-        starts += axis_prior_starts(poses, pts, axes)
-    prior: dict[str, tuple[Joint, float]] = {}
     for kind, j in starts:
         j.residual = _residual(poses, j.poses, pts, size)
         j = refine_joint(data, j, moved, render=False)
         e = track_error_px(data, j)
-        if "axis_prior" in j.extra:
-            if kind not in prior or e < prior[kind][1]:
-                prior[kind] = (j, e)
-        elif kind not in err or e < err[kind]:
-            fitted[kind], err[kind] = j, e
-    free_px = dict(err)
-    for kind, (j, e) in prior.items():
-        if e <= err[kind] + config.axis_prior_margin_px:
+        if kind not in err or e < err[kind]:
             fitted[kind], err[kind] = j, e
     evidence = {
         "revolute_residual": fitted["revolute"].residual,
@@ -287,10 +230,6 @@ def select_joint(data: MotionData, poses: np.ndarray, pts: np.ndarray, whole_obj
         "max_rotation_deg": max_rot, "max_travel_m": float(travel.max()),
         "part_size_m": size, "whole_object_moves": False,
     }
-    if use_prior:
-        evidence["axis_prior"] = {
-            kind: {"free_track_px": free_px[kind], "prior_track_px": prior[kind][1],
-                   "used": "axis_prior" in fitted[kind].extra} for kind in prior}
     # Tied, the hinge wins only if the part turns, per frame and as the fitted hinge (a hinge
     # with a far pivot and small angles imitates a slide).
     hinge_turn = float(np.degrees(np.abs(fitted["revolute"].states).max()))
@@ -353,13 +292,10 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
     sigma = c.smooth_sigma_rad if joint.type == "revolute" else c.smooth_sigma_m
     w_smooth = smooth_weight(data)
     moved_ids = np.nonzero(moved)[0]
-    held = "axis_prior" in joint.extra  # its direction is the object's, not a parameter
     if c.use_tracking and c.joint_track_iterations:
         # Render-free first: the tracks of every frame at once constrain the joint's few
         # parameters far better than each frame's six.
         def track_objective(v):
-            if held:
-                v = torch.cat([u.detach(), v])
             uu, pp, ss = v[:3], v[3:6], torch.cat([torch.zeros(1), v[6:]])
             R, tr = _joint_poses(joint.type, uu, pp, ss)
             loss = w_smooth * _state_smoothness(ss, sigma, c.smooth_order)
@@ -370,16 +306,13 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
                                                 for t in moved_ids) / max(len(moved_ids), 1)
             return loss
 
-        v = _lbfgs(track_objective, torch.cat(([] if held else [u.detach()])
-                                              + [p.detach(), s_free.detach()]),
+        v = _lbfgs(track_objective, torch.cat([u.detach(), p.detach(), s_free.detach()]),
                    c.joint_track_iterations)
-        if held:
-            v = torch.cat([u.detach(), v])
         with torch.no_grad():
             u.copy_(v[:3])
             p.copy_(v[3:6])
             s_free.copy_(v[6:])
-    params = ([] if held else [u]) + [s_free] + ([p] if joint.type == "revolute" else [])
+    params = [u, s_free] + ([p] if joint.type == "revolute" else [])
     iterations = c.joint_iterations if render else 0
     z = None
     if coupling is not None:
@@ -513,5 +446,5 @@ def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
 
 
 __all__ = ["ArticulationError", "Joint", "choose_joint", "fit_prismatic", "fit_revolute",
-           "free_joint", "object_axes", "refine_joint", "search_states", "select_joint", "track_error_px",
+           "free_joint", "refine_joint", "search_states", "select_joint", "track_error_px",
            "with_states"]

@@ -25,8 +25,8 @@ from arthoi.config import Config
 from arthoi.errors import ArthoiError
 from arthoi.runtime import torch_threads
 from arthoi.scene.format import Scene
-from arthoi.stage1.joint import (ArticulationError, Joint, object_axes, refine_joint,
-                                 search_states, select_joint)
+from arthoi.stage1.joint import (ArticulationError, Joint, refine_joint, search_states,
+                                 select_joint)
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
 from arthoi.stage1.motion import (FrameMotion, keep_tracks, prepare, solve_frames,
@@ -228,7 +228,6 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
 
     g = read_gaussians_ply(scene.object_gaussians)
     cam = scene.camera
-    axes = object_axes(g.means)
     hm = obs.human_masks
     tracks = hide_behind_person(obs.tracks, hm, c.person_margin_px)
     classes = classify_tracks(tracks, obs.object_mask, hm[0], c)
@@ -287,8 +286,7 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
         first_poses = first.poses
         if not whole and len(track_x) >= 3:
             try:
-                first_poses = select_joint(data, first.poses, track_x, False, moved, c,
-                                           axes)[0].poses
+                first_poses = select_joint(data, first.poses, track_x, False, moved, c)[0].poses
             except ArticulationError:
                 pass  # judged again on the final per-frame motion
     lap("first_motion")
@@ -350,7 +348,7 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
                           init=first_poses)
     lap("frame_motion")
 
-    joint, evidence = select_joint(data, motion.poses, g.means[labels], whole, moved, c, axes)
+    joint, evidence = select_joint(data, motion.poses, g.means[labels], whole, moved, c)
     joint = refine_joint(data, joint, moved, coupling, motion.coupled)
     lap("joint")
     if coupling is None:  # the single-stage baseline keeps its coupled states
