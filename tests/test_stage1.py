@@ -668,3 +668,35 @@ def test_state_search_recovers_states_the_gradient_left_off():
     off = search_states(dataclasses.replace(data, config=dataclasses.replace(
         cfg, state_search_steps=0)), joint, moved)
     assert off is joint
+
+
+def test_batched_track_and_binding_losses_match_the_per_frame_ones():
+    """track_losses / binding_losses over all frames at once equal track_loss / binding_loss
+    frame by frame (some tracks hidden, one frame with none seen), gradients included."""
+    import torch
+
+    from arthoi.stage1.motion import (binding_loss, binding_losses, prepare, track_loss,
+                                      track_losses)
+
+    g, labels, cam, x, px, poses, _ = _door_tracks("revolute", T=6)
+    T = len(poses)
+    rng = np.random.default_rng(2)
+    vis = rng.uniform(size=(T, len(x))) > 0.3
+    vis[3] = False
+    px = np.where(vis[..., None], px, np.nan)
+    none = np.zeros((T, 96, 96), bool)
+    pairs = np.stack([np.arange(5), 400 + np.arange(5)], 1)
+    data = prepare(g, labels, cam, np.zeros((T, 96, 96, 3), np.uint8), none, none, ~none, x,
+                   px, vis, pairs)
+    R = torch.tensor(poses[:, :3, :3], dtype=torch.float32, requires_grad=True)
+    tr = torch.tensor(poses[:, :3, 3] + 0.01, dtype=torch.float32, requires_grad=True)
+    for batched, single in (
+            (track_losses(data, R, tr), [track_loss(data, t, R[t], tr[t]) for t in range(T)]),
+            (binding_losses(data, R, tr), [binding_loss(data, R[t], tr[t]) for t in range(T)])):
+        single = torch.stack(single)
+        assert torch.allclose(batched, single, rtol=1e-5, atol=1e-7)
+        ga = torch.autograd.grad(batched.sum(), [R, tr])
+        gb = torch.autograd.grad(single.sum(), [R, tr])
+        assert all(torch.isfinite(a).all() and torch.allclose(a, b, rtol=1e-4, atol=1e-6)
+                   for a, b in zip(ga, gb))
+    assert float(track_losses(data, R, tr)[3].detach()) == 0.0

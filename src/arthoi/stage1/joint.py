@@ -24,8 +24,8 @@ import torch
 from arthoi.config import Stage1Config
 from arthoi.errors import ArthoiError
 from arthoi.geometry import prismatic_pose, revolute_pose
-from arthoi.stage1.motion import (MotionData, _lbfgs, binding_loss, project, render_loss,
-                                  rotvec_to_matrix, smooth_weight, track_loss)
+from arthoi.stage1.motion import (MotionData, _lbfgs, binding_losses, project, render_loss,
+                                  rotvec_to_matrix, smooth_weight, track_losses)
 
 
 class ArticulationError(ArthoiError):
@@ -292,6 +292,7 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
     sigma = c.smooth_sigma_rad if joint.type == "revolute" else c.smooth_sigma_m
     w_smooth = smooth_weight(data)
     moved_ids = np.nonzero(moved)[0]
+    moved_t = torch.as_tensor(moved_ids)
     if c.use_tracking and c.joint_track_iterations:
         # Render-free first: the tracks of every frame at once constrain the joint's few
         # parameters far better than each frame's six.
@@ -299,11 +300,10 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
             uu, pp, ss = v[:3], v[3:6], torch.cat([torch.zeros(1), v[6:]])
             R, tr = _joint_poses(joint.type, uu, pp, ss)
             loss = w_smooth * _state_smoothness(ss, sigma, c.smooth_order)
-            loss = loss + c.w_tracks * sum(track_loss(data, t, R[t], tr[t])
-                                           for t in range(1, T)) / (T - 1)
-            if c.use_binding and c.w_binding > 0 and len(data.pairs):
-                loss = loss + c.w_binding * sum(binding_loss(data, R[t], tr[t])
-                                                for t in moved_ids) / max(len(moved_ids), 1)
+            loss = loss + c.w_tracks * track_losses(data, R, tr)[1:].mean()
+            if c.use_binding and c.w_binding > 0 and len(data.pairs) and len(moved_ids):
+                loss = loss + c.w_binding * binding_losses(data, R[moved_t],
+                                                           tr[moved_t]).mean()
             return loss
 
         v = _lbfgs(track_objective, torch.cat([u.detach(), p.detach(), s_free.detach()]),
@@ -326,11 +326,9 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
         R, tr = _joint_poses(joint.type, u, p, s)
         loss = w_smooth * _state_smoothness(s, sigma, c.smooth_order)
         if c.use_tracking and c.w_tracks > 0:
-            loss = loss + c.w_tracks * sum(track_loss(data, t, R[t], tr[t])
-                                           for t in range(1, T)) / (T - 1)
-        if c.use_binding and c.w_binding > 0 and len(data.pairs):
-            loss = loss + c.w_binding * sum(binding_loss(data, R[t], tr[t])
-                                            for t in moved_ids) / max(len(moved_ids), 1)
+            loss = loss + c.w_tracks * track_losses(data, R, tr)[1:].mean()
+        if c.use_binding and c.w_binding > 0 and len(data.pairs) and len(moved_ids):
+            loss = loss + c.w_binding * binding_losses(data, R[moved_t], tr[moved_t]).mean()
         if c.use_rendering and c.w_rec > 0 and len(moved_ids):
             k = min(c.joint_render_frames, len(moved_ids))
             pick = rng.choice(moved_ids, size=k, replace=False)
@@ -376,17 +374,15 @@ def _state_costs(data: MotionData, joint: Joint, t: int, cand: np.ndarray,
     u = torch.as_tensor(joint.axis, dtype=torch.float32)
     p = torch.as_tensor(joint.pivot, dtype=torch.float32)
     R, tr = _joint_poses(joint.type, u, p, torch.as_tensor(cand, dtype=torch.float32))
-    out = np.zeros(len(cand))
-    for k in range(len(cand)):
-        v = torch.zeros(())
-        if c.use_tracking and c.w_tracks > 0:
-            v = v + c.w_tracks * track_loss(data, t, R[k], tr[k])
-        if c.use_binding and c.w_binding > 0 and len(data.pairs):
-            v = v + c.w_binding * binding_loss(data, R[k], tr[k])
-        if rendered:
-            v = v + c.w_rec * render_loss(data, t, R[k], tr[k])
-        out[k] = float(v)
-    return out
+    out = torch.zeros(len(cand))
+    if c.use_tracking and c.w_tracks > 0:
+        out += c.w_tracks * track_losses(data, R, tr, torch.full((len(cand),), t))
+    if c.use_binding and c.w_binding > 0 and len(data.pairs):
+        out += c.w_binding * binding_losses(data, R, tr)
+    if rendered:
+        out += c.w_rec * torch.stack([render_loss(data, t, R[k], tr[k])
+                                      for k in range(len(cand))])
+    return out.double().numpy()
 
 
 def _chain_minimum(cand: np.ndarray, unary: np.ndarray, weight: float) -> np.ndarray:
@@ -416,8 +412,8 @@ def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
     can be evaluated on a grid around the current state (``state_search_deg`` or
     ``state_search_m`` either side, ``state_search_steps`` candidates), and the states of all
     frames chosen together with the smoothness term exactly (:func:`_chain_minimum`). Two
-    finer grids around that choice (spacing a half and a quarter of the coarse one) then set
-    the value within an eighth of a coarse step. Frame 0
+    finer rounds (the choice and its neighbours at a half and a quarter of the coarse
+    spacing) then set the value within an eighth of a coarse step. Frame 0
     stays at state 0. Free joints and ``state_search_steps`` = 0 return the joint as it is.
     """
     c = data.config
@@ -430,9 +426,10 @@ def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
     rendered = moved.copy() & (c.use_rendering and c.w_rec > 0)
     states = joint.states.copy()
     step = 2 * half / (c.state_search_steps - 1)
-    # The coarse grid, then two of 5 candidates at half and a quarter of its spacing.
+    # The coarse grid, then the choice and its neighbours at half and a quarter of its
+    # spacing (the coarse choice is the grid point nearest the best state).
     for offsets in (np.linspace(-half, half, c.state_search_steps),
-                    np.linspace(-step, step, 5), np.linspace(-step, step, 5) / 2):
+                    np.array([-step, 0, step]) / 2, np.array([-step, 0, step]) / 4):
         cand = states[:, None] + offsets[None, :]
         cand[0] = 0.0
         unary = np.zeros(cand.shape)

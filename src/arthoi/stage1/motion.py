@@ -271,6 +271,29 @@ def track_loss(data: MotionData, t: int, R: torch.Tensor, tr: torch.Tensor) -> t
     return (d * d * torch.log1p((e / d) ** 2)).mean()
 
 
+def track_losses(data: MotionData, R: torch.Tensor, tr: torch.Tensor,
+                 frames: torch.Tensor | None = None) -> torch.Tensor:
+    """:func:`track_loss` of many frames at once: the part at R [K, 3, 3], tr [K, 3] on the
+    ``frames`` [K] (default all T). Returns [K]; 0 where no track is seen."""
+    t = torch.arange(data.num_frames) if frames is None else torch.as_tensor(frames)
+    vis = data.track_vis[t]
+    x = torch.einsum("kij,mj->kmi", R, data.track_x) + tr[:, None]
+    px = torch.where(vis[..., None], data.track_px[t], 0.0)
+    e = (project(data, x) - px).norm(dim=-1) / (data.config.track_sigma * data.diag_px)
+    d = data.config.track_robust
+    rho = torch.where(vis, d * d * torch.log1p((e / d) ** 2), 0.0)
+    return rho.sum(1) / vis.sum(1).clamp_min(1)
+
+
+def binding_losses(data: MotionData, R: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+    """:func:`binding_loss` of the part at each of R [K, 3, 3], tr [K, 3]. Returns [K]."""
+    if len(data.pairs) == 0:
+        return torch.zeros(len(R))
+    mi = torch.einsum("kij,pj->kpi", R, data.moving["means"][data.pairs[:, 0]]) + tr[:, None]
+    sj = data.static["means"][data.pairs[:, 1]]
+    return (((mi - sj).norm(dim=-1) - data.rest) / data.config.binding_sigma_m).pow(2).mean(1)
+
+
 @torch.no_grad()
 def track_residuals(data: MotionData, poses: np.ndarray) -> np.ndarray:
     """[M] each track's median reprojection error (pixels) over the frames it is seen on,
