@@ -358,6 +358,7 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
 
 
 def with_states(joint: Joint, states: np.ndarray) -> Joint:
+    """The joint with other states [T] (and the poses they give); axis and pivot kept."""
     make = revolute_pose if joint.type == "revolute" else (
         lambda a, _p, st: prismatic_pose(a, st))
     poses = np.stack([make(joint.axis, joint.pivot, st) for st in states])
@@ -413,8 +414,9 @@ def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
     ``state_search_m`` either side, ``state_search_steps`` candidates), and the states of all
     frames chosen together with the smoothness term exactly (:func:`_chain_minimum`). Two
     finer rounds (the choice and its neighbours at a half and a quarter of the coarse
-    spacing) then set the value within an eighth of a coarse step. Frame 0
-    stays at state 0. Free joints and ``state_search_steps`` = 0 return the joint as it is.
+    spacing) then set the value within an eighth of a coarse step. Frame 0 stays at state
+    0. Free joints and ``state_search_steps`` = 0 return the joint as it is; otherwise the
+    states before the search are kept in ``extra["state_search"]["before"]``.
     """
     c = data.config
     T = data.num_frames
