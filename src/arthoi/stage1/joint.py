@@ -346,15 +346,12 @@ def refine_joint(data: MotionData, joint: Joint, moved: np.ndarray, coupling=Non
         axis = (u / u.norm()).double().numpy()
         pivot = p.detach().double().numpy()
     axis, s = _signed(axis, s)
-    make = revolute_pose if joint.type == "revolute" else (
-        lambda a, _p, st: prismatic_pose(a, st))
-    poses = np.stack([make(axis, pivot, st) for st in s])
     if joint.type == "revolute":
         # Report the pivot as the axis point closest to the part's centre.
         centre = data.centre.double().numpy()
         pivot = pivot + axis * ((centre - pivot) @ axis)
-    out = Joint(joint.type, axis, pivot, s, poses, joint.residual, dict(joint.extra))
-    return out
+    return with_states(Joint(joint.type, axis, pivot, s, joint.poses, joint.residual,
+                             joint.extra), s)
 
 
 def with_states(joint: Joint, states: np.ndarray) -> Joint:
@@ -425,9 +422,10 @@ def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
     half = np.deg2rad(c.state_search_deg) if joint.type == "revolute" else c.state_search_m
     sigma = c.smooth_sigma_rad if joint.type == "revolute" else c.smooth_sigma_m
     weight = smooth_weight(data) / sigma ** 2
-    rendered = moved.copy() & (c.use_rendering and c.w_rec > 0)
+    rendered = np.asarray(moved, bool) & (c.use_rendering and c.w_rec > 0)
     states = joint.states.copy()
     step = 2 * half / (c.state_search_steps - 1)
+    chosen = None  # each frame's cost at ``states``, known after the first round
     # The coarse grid, then the choice and its neighbours at half and a quarter of its
     # spacing (the coarse choice is the grid point nearest the best state).
     for offsets in (np.linspace(-half, half, c.state_search_steps),
@@ -435,10 +433,14 @@ def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
         cand = states[:, None] + offsets[None, :]
         cand[0] = 0.0
         unary = np.zeros(cand.shape)
+        new = np.ones(len(offsets), bool) if chosen is None else offsets != 0
         for t in range(1, T):
-            unary[t] = _state_costs(data, joint, t, cand[t], bool(rendered[t]))
+            unary[t, new] = _state_costs(data, joint, t, cand[t, new], bool(rendered[t]))
+            if chosen is not None:
+                unary[t, ~new] = chosen[t]
         k = _chain_minimum(cand, unary, weight)
         states = cand[np.arange(T), k]
+        chosen = unary[np.arange(T), k]
     out = with_states(joint, states)
     out.extra["state_search"] = {"before": joint.states.tolist()}
     return out
