@@ -637,6 +637,42 @@ def test_chain_minimum_matches_brute_force():
     assert np.isclose(cost(got), cost(best)) and tuple(got) == best
 
 
+def test_quadratic_polish_finds_the_vertices_between_grid_points():
+    """Costs that are parabolas with their minima between the grid points: without smoothness
+    the polish returns each vertex exactly; with it, the exact minimiser of the continuous
+    objective (brute-force check by scipy); a frame at the grid's edge keeps its state."""
+    from scipy.optimize import minimize
+
+    from arthoi.stage1.joint import _quadratic_polish
+
+    rng = np.random.default_rng(0)
+    T, h = 6, 0.01
+    truth = np.r_[0.0, np.cumsum(rng.uniform(0.05, 0.1, T - 1))]
+    grid = np.round(truth / h) * h  # the grid choice, within h/2 of the vertex
+    seen = grid[:, None] + h * np.array([-1.0, 1.0])[None, :]
+    curv = rng.uniform(1.0, 5.0, T)
+
+    def q(s):
+        return curv[:, None] * (s - truth[:, None]) ** 2
+
+    got = _quadratic_polish(grid, q(grid[:, None])[:, 0], seen, q(seen), 0.0)
+    assert got[0] == 0.0 and np.allclose(got[1:], truth[1:], atol=1e-9)
+    w = 0.3
+    got = _quadratic_polish(grid, q(grid[:, None])[:, 0], seen, q(seen), w)
+
+    def f(s):
+        s = np.r_[0.0, s]
+        return (curv * (s - truth) ** 2)[1:].sum() + w * (np.diff(s) ** 2).sum()
+
+    ref = minimize(f, grid[1:], method="BFGS", options={"gtol": 1e-12}).x
+    inside = (ref > seen[1:, 0]) & (ref < seen[1:, 1])
+    assert inside.all() and np.allclose(got[1:], ref, atol=1e-6)
+    edge = seen.copy()
+    edge[3] = grid[3] - h  # nothing evaluated above frame 3's choice
+    got = _quadratic_polish(grid, q(grid[:, None])[:, 0], edge, q(edge), 0.0)
+    assert got[3] == grid[3] and np.allclose(got[[1, 2, 4, 5]], truth[[1, 2, 4, 5]])
+
+
 def test_state_search_recovers_states_the_gradient_left_off():
     """The door's states set 6 degrees wrong (alternately either side) on the true hinge: the
     search along the joint, by the rendering loss alone (no track is seen; the clip's 12
@@ -663,6 +699,11 @@ def test_state_search_recovers_states_the_gradient_left_off():
     moved = np.arange(T) > 0
     found = search_states(data, joint, moved)
     assert np.degrees(np.abs(found.states - truth)).max() < 1.0
+    # Started 0.06 degrees away (float noise carried through the refinement), the grid moves
+    # with its start; the polished states move far less.
+    shifted = wrong + np.r_[0.0, np.full(T - 1, 1e-3)]
+    again = search_states(data, with_states(joint, shifted), moved)
+    assert np.abs(again.states - found.states).max() < 3e-4
     assert np.allclose(found.extra["state_search"]["before"], wrong)
     assert np.allclose(found.poses[-1], poses[-1], atol=0.02)
     off = search_states(dataclasses.replace(data, config=dataclasses.replace(

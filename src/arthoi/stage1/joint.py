@@ -401,6 +401,43 @@ def _chain_minimum(cand: np.ndarray, unary: np.ndarray, weight: float) -> np.nda
     return k
 
 
+def _quadratic_polish(states: np.ndarray, cost: np.ndarray, seen: np.ndarray,
+                      seen_cost: np.ndarray, weight: float) -> np.ndarray:
+    """Sub-grid states from the grid choice: each frame's cost is modelled by the parabola
+    through its chosen state ``states`` [T] (cost [T]) and the nearest evaluated states either
+    side (``seen``, ``seen_cost`` [T, M]), and the sum of these parabolas plus
+    weight * sum_t (s_t - s_{t-1})^2 is minimised exactly (one linear solve), each state kept
+    between its two neighbours. A grid choice alone moves by a whole grid step when float
+    noise tips one candidate over its neighbour; the parabola's vertex moves with the noise.
+    Frame 0, frames at the grid's edge and frames whose parabola is not convex keep their
+    grid state."""
+    T = len(states)
+    lo, hi = states.copy(), states.copy()
+    M = np.zeros((T, T))
+    rhs = np.zeros(T)
+    for t in range(T):
+        d = seen[t] - states[t]
+        below, above = d < -1e-12, d > 1e-12
+        a = 0.0
+        if t > 0 and below.any() and above.any():
+            i = np.flatnonzero(below)[d[below].argmax()]
+            j = np.flatnonzero(above)[d[above].argmin()]
+            x = np.array([d[i], 0.0, d[j]])
+            a, b, _ = np.polyfit(x, [seen_cost[t, i], cost[t], seen_cost[t, j]], 2)
+            lo[t], hi[t] = states[t] + d[i], states[t] + d[j]
+        if a <= 1e-12:  # fixed: frame 0, the grid's edge, or no curvature to trust
+            M[t, t], rhs[t] = 1.0, states[t]
+            continue
+        # d/ds of a (s - s_t)^2 + b (s - s_t) + the smoothness with both neighbours
+        M[t, t] = 2 * a
+        rhs[t] = 2 * a * states[t] - b
+        for n in (t - 1, t + 1):
+            if 0 <= n < T:
+                M[t, t] += 2 * weight
+                M[t, n] -= 2 * weight
+    return np.clip(np.linalg.solve(M, rhs), lo, hi)
+
+
 def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
     """Re-choose every frame's joint state along the fitted axis by exhaustive 1-D search.
 
@@ -411,7 +448,8 @@ def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
     ``state_search_m`` either side, ``state_search_steps`` candidates), and the states of all
     frames chosen together with the smoothness term exactly (:func:`_chain_minimum`). Two
     finer rounds (the choice and its neighbours at a half and a quarter of the coarse
-    spacing) then set the value within an eighth of a coarse step. Frame 0 stays at state
+    spacing) narrow it to an eighth of a coarse step, and :func:`_quadratic_polish` sets it
+    between the grid points (so float noise in the costs moves it little). Frame 0 stays at state
     0. Free joints and ``state_search_steps`` = 0 return the joint as it is; otherwise the
     states before the search are kept in ``extra["state_search"]["before"]``.
     """
@@ -426,6 +464,7 @@ def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
     states = joint.states.copy()
     step = 2 * half / (c.state_search_steps - 1)
     chosen = None  # each frame's cost at ``states``, known after the first round
+    seen_s, seen_cost = [], []  # every evaluated (state, cost), [T] per round
     # The coarse grid, then the choice and its neighbours at half and a quarter of its
     # spacing (the coarse choice is the grid point nearest the best state).
     for offsets in (np.linspace(-half, half, c.state_search_steps),
@@ -438,9 +477,13 @@ def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
             unary[t, new] = _state_costs(data, joint, t, cand[t, new], bool(rendered[t]))
             if chosen is not None:
                 unary[t, ~new] = chosen[t]
+        seen_s.append(cand[:, new])
+        seen_cost.append(unary[:, new])
         k = _chain_minimum(cand, unary, weight)
         states = cand[np.arange(T), k]
         chosen = unary[np.arange(T), k]
+    states = _quadratic_polish(states, chosen, np.concatenate(seen_s, 1),
+                               np.concatenate(seen_cost, 1), weight)
     out = with_states(joint, states)
     out.extra["state_search"] = {"before": joint.states.tolist()}
     return out
