@@ -69,6 +69,37 @@ def test_no_body_vertex_inside_the_object(small_scene):
     assert depth <= 0.01, f"body vertex {depth * 100:.1f} cm inside the object"
 
 
+def test_body_moves_at_human_speeds(small_scene):
+    """No joint of the true motion jumps: the speed limits hold up to their soft penalty (the
+    generator before them threw a head or a wrist 10-30 m/s between two frames), measured
+    here from the written gt joints, and gt/meta.json records the same figures."""
+    from arthoi.config import GenerateConfig
+    from arthoi.priors.procedural.choreography import max_speeds
+
+    gt = np.load(small_scene.root / "gt" / "human.npz")
+    fps = json.loads((small_scene.root / "scene.json").read_text())["fps"]
+    body, hand = max_speeds(gt["joints"], list(gt["joint_names"]), fps)
+    cfg = GenerateConfig()
+    assert body <= 1.3 * cfg.max_body_speed_m_s and hand <= 1.3 * cfg.max_hand_speed_m_s, \
+        (body, hand)
+    q = json.loads((small_scene.root / "gt" / "meta.json").read_text())["quality"]
+    assert np.isclose(q["max_body_speed_m_s"], body, rtol=1e-3)
+    assert np.isclose(q["max_hand_speed_m_s"], hand, rtol=1e-3)
+
+
+def test_max_speeds_on_a_known_motion():
+    from arthoi.priors.procedural.choreography import max_speeds
+
+    names = ["root", "head", "wrist.L", "finger1-1.L"]
+    J = np.zeros((5, 4, 3))
+    J[:, 1, 0] = 0.05 * np.arange(5)  # head 5 cm a frame
+    J[3:, 2, 1] = 0.2  # wrist 20 cm in one step
+    J[:, 3, 2] = 0.01 * np.arange(5)
+    body, hand = max_speeds(J, names, 24.0)
+    assert np.isclose(body, 1.2) and np.isclose(hand, 4.8)
+    assert max_speeds(J[:1], names, 24.0) == (0.0, 0.0)
+
+
 def test_mediapipe_detects_the_person(small_scene):
     from arthoi.perception.pose import pose_detection_rate
 
@@ -201,3 +232,18 @@ def test_part_follows_only_a_hand_on_its_path():
     out = follow_hand(obj, tl, {g.side: off})
     assert abs(out.states[5] - lag[4]) < (hi - lo) / 1000
     assert np.allclose(out.states[6:], lag[6:], atol=(hi - lo) / 1000)
+
+
+def test_suite_scenes_of_another_generator_version_are_made_again(tmp_path):
+    from arthoi.bench.suites import Suite, _matches
+    from arthoi.priors.procedural.generator import GENERATOR_VERSION
+
+    suite = Suite("t", (("fridge", 0),), 48, 256)
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "gt" / "meta.json").write_text(json.dumps({"category": "fridge", "seed": 0}))
+    for version, expected in ((GENERATOR_VERSION, True), (GENERATOR_VERSION - 1, False),
+                              (None, False)):
+        gen = {"frames": 48} | ({} if version is None else {"version": version})
+        (tmp_path / "scene.json").write_text(json.dumps({"generator": gen,
+                                                         "image_size": [256, 256]}))
+        assert _matches(tmp_path, suite, "fridge", 0) is expected

@@ -36,6 +36,11 @@ class GenerateConfig:
     """torch CPU threads while generating. Fixed, so a scene is the same on every machine
     (thread counts change float sums in the body-model IK, and so the motion and the chosen
     camera); one thread is also the fastest for these small tensors."""
+    max_body_speed_m_s: float = 1.5
+    """Fastest a body joint may move (m/s; the inverse kinematics pays for more): a person
+    bending to look into a fridge moves the head at about 1 m/s."""
+    max_hand_speed_m_s: float = 3.0
+    """Fastest a forearm, hand or finger joint may move (m/s; a quick reach peaks near 2)."""
     contact_tolerance_m: float = 0.02
     """Largest distance from the holding hand to the handle on a contact frame (accepted)."""
     penetration_tolerance_m: float = 0.01
@@ -52,6 +57,8 @@ class GenerateConfig:
             raise ArthoiError(f"fps must be between 10 and 60, got {self.fps}")
         if self.object_gaussians < 1000:
             raise ArthoiError("object_gaussians must be at least 1000")
+        if not (self.max_body_speed_m_s > 0 and self.max_hand_speed_m_s > 0):
+            raise ArthoiError("max_body_speed_m_s and max_hand_speed_m_s must be > 0")
 
 
 @dataclass

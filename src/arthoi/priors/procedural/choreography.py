@@ -94,6 +94,22 @@ def follow_hand(obj: ProceduralObject, tl: Timeline, palms: dict[str, np.ndarray
     return replace(tl, states=states)
 
 
+def hand_joints(names: list[str]) -> np.ndarray:
+    """[J] bool: the forearm, hand and finger joints of a body model's joint names (they may
+    move faster than the rest of the body)."""
+    return np.array([n.startswith(("lowerarm", "wrist", "finger", "metacarpal")) for n in names])
+
+
+def max_speeds(joints: np.ndarray, names: list[str], fps: float) -> tuple[float, float]:
+    """Fastest speed (m/s) of a body joint and of a hand joint (:func:`hand_joints`) over a
+    motion, joints [T, J, 3] (m) at ``fps``."""
+    if len(joints) < 2:
+        return 0.0, 0.0
+    v = np.linalg.norm(np.diff(joints, axis=0), axis=-1).max(0) * fps  # [J]
+    hand = hand_joints(names)
+    return float(v[~hand].max(initial=0.0)), float(v[hand].max(initial=0.0))
+
+
 def hold_untouched(states: np.ndarray, touching: np.ndarray) -> np.ndarray:
     """States [T] with every change between frames t-1 and t dropped unless the hand touches
     the handle on both frames (touching [T] bool): the part moves only when it is held."""
@@ -352,7 +368,19 @@ class MotionSolver:
         # (m; None: never; the generator sets its penetration tolerance).
         self.extra_polish_rounds, self.depth_target = 2, None
         self.free_fraction = 0.5
+        # Joint speed limits (m per frame, [J]; None: none): the other terms are weighted far
+        # above the smoothness of the parameters, and alone they let a collision or a reach
+        # throw the head or a wrist 0.5-1 m in one frame (10-30 m/s).
+        self.speed_cap: torch.Tensor | None = None
+        self.w_speed = 1e4
         self.debug = {}
+
+    def limit_speed(self, body_m_s: float, hand_m_s: float, fps: float) -> None:
+        """Cap every joint's speed: forearms, hands and fingers at ``hand_m_s`` (a reach), the
+        rest of the body at ``body_m_s`` (m/s, at ``fps`` frames per second)."""
+        hand = hand_joints(self.names)
+        self.speed_cap = torch.as_tensor(np.where(hand, hand_m_s, body_m_s) / fps,
+                                         dtype=torch.float32)
 
     def _assemble(self, v: dict[str, torch.Tensor], T: int) -> BodyParams:
         body = self.body
@@ -510,6 +538,9 @@ class MotionSolver:
             pelvis_xy = v["root_t"][:, :2]
             feet_xy = sole0[:, :2].mean(0)
             loss = loss + 20.0 * (torch.relu((pelvis_xy - feet_xy).norm(dim=-1) - 0.12) ** 2).sum()
+            if self.speed_cap is not None and T > 1:
+                step = (out.joints[1:] - out.joints[:-1]).norm(dim=-1)  # [T-1, J] m/frame
+                loss = loss + self.w_speed * (torch.relu(step - self.speed_cap) ** 2).sum()
             # Smooth in time: velocity and acceleration of every parameter.
             for x in v.values():
                 if T > 2:

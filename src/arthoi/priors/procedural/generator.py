@@ -21,8 +21,8 @@ from arthoi.io import atomic_dir, write_json, write_npy, write_npz
 from arthoi.priors.procedural import textures as tx
 from arthoi.priors.procedural.assets import ProceduralObject, make_object
 from arthoi.priors.procedural.choreography import (
-    MotionSolver, build_rig, choose_placement, hold_untouched, plan_timeline, _hand_targets,
-    _yaw_matrix)
+    MotionSolver, build_rig, choose_placement, hold_untouched, max_speeds, plan_timeline,
+    _hand_targets, _yaw_matrix)
 from arthoi.priors.procedural.primitives import Primitive, merge_meshes, primitive_mesh, sdf_numpy
 from arthoi.priors.procedural.prompt import parse_prompt
 from arthoi.priors.procedural.render import (
@@ -35,6 +35,10 @@ from arthoi.scene.video import write_depth_png, write_mask_png, write_video
 
 
 log = logging.getLogger(__name__)
+
+GENERATOR_VERSION = 2
+"""Bumped when the same seed would make a different scene (2: joint speed limits); scene.json
+records it, and benchmark suites made by another version are generated again."""
 
 
 @dataclass
@@ -318,6 +322,7 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
     t1 = time.perf_counter()
     solver = MotionSolver(body, rig, obj, shape)
     solver.depth_target = cfg.penetration_tolerance_m
+    solver.limit_speed(cfg.max_body_speed_m_s, cfg.max_hand_speed_m_s, cfg.fps)
     hand_ids = {s: body.hand_vertex_ids(s) for s in ("left", "right")}
     best = None
     full_range = obj.limits[1] - obj.limits[0]
@@ -383,6 +388,8 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
                "max_penetration_m": float(depth),
                "contact_tolerance_m": cfg.contact_tolerance_m,
                "penetration_tolerance_m": cfg.penetration_tolerance_m}
+    quality["max_body_speed_m_s"], quality["max_hand_speed_m_s"] = max_speeds(
+        posed.joints.numpy(), list(body.joint_names), cfg.fps)
     if not quality["ok"] and cfg.strict:
         raise GenerationError(
             f"{category} seed {seed}: no valid motion after {cfg.max_attempts} attempts "
@@ -467,8 +474,8 @@ def _generate(prompt: str, out: Path, category: str | None, seed: int, cfg: Gene
             "environment": {"mesh": "environment/mesh.glb"},
             "human": {"model": body.name},
             "video": "video.mp4",
-            "generator": {"name": "arthoi.procedural", "seed": seed, "category": category,
-                          "action": action, "frames": T},
+            "generator": {"name": "arthoi.procedural", "version": GENERATOR_VERSION,
+                          "seed": seed, "category": category, "action": action, "frames": T},
         }
         write_json(tmp / "scene.json", scene_json)
         gt = tmp / "gt"
