@@ -74,11 +74,9 @@ def test_body_moves_at_human_speeds(small_scene):
     generator before them threw a head or a wrist 10-30 m/s between two frames), measured
     here from the written gt joints, and gt/meta.json records the same figures."""
     from arthoi.config import GenerateConfig
-    from arthoi.priors.procedural.choreography import max_speeds
+    from arthoi.validate import joint_speeds
 
-    gt = np.load(small_scene.root / "gt" / "human.npz")
-    fps = json.loads((small_scene.root / "scene.json").read_text())["fps"]
-    body, hand = max_speeds(gt["joints"], list(gt["joint_names"]), fps)
+    body, hand = joint_speeds(small_scene.root)
     cfg = GenerateConfig()
     assert body <= 1.3 * cfg.max_body_speed_m_s and hand <= 1.3 * cfg.max_hand_speed_m_s, \
         (body, hand)

@@ -86,10 +86,27 @@ def check_ground_truth(scene_dir: str | Path) -> dict:
     scene_dir = Path(scene_dir)
     frac = part_mask_consistency(scene_dir)
     contact, pen, undriven = contact_and_penetration(scene_dir)
+    body_v, hand_v = joint_speeds(scene_dir)
     return {
         "part_mask_inside": frac,
         "max_hand_handle_distance_m": contact,
         "max_penetration_m": pen,
         "undriven_frames": undriven,
+        "max_body_speed_m_s": body_v,
+        "max_hand_speed_m_s": hand_v,
         "ok": bool(frac >= 0.95 and contact <= 0.02 and pen <= 0.01 and undriven == 0),
     }
+
+
+def joint_speeds(scene_dir: str | Path) -> tuple[float, float]:
+    """Fastest body and hand joint speed (m/s) of the true motion (gt/human.npz at the
+    scene's fps); 0 without a person."""
+    from arthoi.priors.procedural.choreography import max_speeds
+
+    scene_dir = Path(scene_dir)
+    path = scene_dir / "gt" / "human.npz"
+    if not path.exists():
+        return 0.0, 0.0
+    gt = np.load(path)
+    fps = json.loads((scene_dir / "scene.json").read_text())["fps"]
+    return max_speeds(gt["joints"], [str(n) for n in gt["joint_names"]], fps)

@@ -32,7 +32,7 @@ def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=
     cfg = GenerateConfig(frames=frames, size=size)
     header = (f"{'category':16s} {'seed':>4s} {'time s':>7s} {'pose det %':>10s} "
               f"{'part-mask %':>11s} {'hand-handle cm':>14s} {'undriven':>8s} {'penetr. cm':>10s} "
-              f"{'achieved %':>10s} {'ok':>3s}")
+              f"{'achieved %':>10s} {'body m/s':>8s} {'hand m/s':>8s} {'ok':>3s}")
     print(header)
     print("-" * len(header))
     with tempfile.TemporaryDirectory() as tmp:
@@ -57,7 +57,9 @@ def run_generate_bench(frames: int = 48, size: int = 256, seeds=(0,), json_path=
                       f"{100 * gt['part_mask_inside']:11.1f} "
                       f"{100 * gt['max_hand_handle_distance_m']:14.2f} {gt['undriven_frames']:8d} "
                       f"{100 * gt['max_penetration_m']:10.2f} "
-                      f"{100 * row['achieved_motion_fraction']:10.1f} {'yes' if gt['ok'] else 'no':>3s}",
+                      f"{100 * row['achieved_motion_fraction']:10.1f} "
+                      f"{gt['max_body_speed_m_s']:8.2f} {gt['max_hand_speed_m_s']:8.2f} "
+                      f"{'yes' if gt['ok'] else 'no':>3s}",
                       flush=True)
     secs = np.array([r["seconds"] for r in rows])
     det = np.array([r["pose_detection"] for r in rows])
