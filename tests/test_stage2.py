@@ -406,7 +406,9 @@ def test_scene_glb_reimports_with_frames_and_nodes(tmp_path):
 @pytest.mark.slow
 def test_contacts_on_a_generated_scene_pick_the_holding_hand(fridge_run, fridge_scene):
     """On the true articulation of a generated fridge scene (observations from the run's
-    cached copy), the contacts name the hand that opens the door and its frames."""
+    cached copy), the contacts name the hand that opens the door and its frames. (This scene's
+    opening hand is behind the body, its initial depth 0.5 m off: judged by its travel across
+    the line of sight, it is not refused.)"""
     from arthoi.bench.stage2 import gt_object
     from arthoi.config import Config
     from arthoi.perception.observe import observe
@@ -508,3 +510,15 @@ def test_orbit_keeps_the_scene_in_view_from_every_side():
             assert c[2] > 0 and np.hypot(c[0], c[1]) < 1e-9 * c[2]
     np.testing.assert_allclose(np.linalg.inv(orbit_cameras(centre, T_cw, 4)[0])[:3, 3], eye0,
                                atol=1e-9)
+
+
+def test_travel_across_the_line_of_sight():
+    """A hidden hand's initial depth is a guess: its travel is judged across the line of
+    sight only (a point moving straight away from the camera has travelled nothing there)."""
+    from arthoi.stage2.contacts import _travel
+
+    eye = np.zeros(3)
+    X = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 2.5], [0.3, 0.0, 2.0]])
+    assert np.isclose(_travel(X), 0.5)
+    assert np.isclose(_travel(X, eye), 0.3)
+    assert np.isclose(_travel(X[:2], eye), 0.0)

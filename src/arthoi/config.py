@@ -768,7 +768,9 @@ class Stage2Config:
     """A holding hand is refused when its held point travels (metres, over the grasp) more than
     this many times the initial motion's hand plus ``hold_travel_slack_m``: the object's
     motion is then not what the hand did (a wrong Stage-I joint would drag the body along).
-    On the standard suite's true articulations the ratio is at most 1.6."""
+    On the standard suite's true articulations the ratio is at most 1.6. For a hand whose
+    keypoints are not clearly seen (median confidence below ``hand_clear_confidence``) only
+    the travel across the line of sight counts: its depth in the initial motion is a guess."""
     hold_travel_slack_m: float = 0.15
     """...(the initial hand's own error)."""
     hand_clear_confidence: float = 0.5

@@ -10,7 +10,8 @@ its keypoints follow that point's projection while the part moves (``hold_eviden
 overlap in the image alone is not enough, a hand hanging in front of a door overlaps it
 without holding it. The hand that follows most of the point's motion holds; the other too
 when it also follows closely (a box carried in two hands); neither when its held point
-travels far more than the initial motion's hand (a Stage-I motion the hand did not make).
+travels far more than the initial motion's hand (a Stage-I motion the hand did not make;
+across the line of sight only when the hand is hidden, its depth a guess).
 A hold spans the grasp, trimmed where the hand has left the point and extended while it stays
 there (approach and release). Targets are the held points moved with the part. Frames:
 world; pixels OpenCV.
@@ -116,6 +117,16 @@ def hand_centres_2d(keypoints, min_confidence: float = 0.05
         for t in np.nonzero(ok.any(1))[0]:
             out[t, k] = uv[t, ok[t]].mean(0)
     return out, confidence
+
+
+def _travel(X: np.ndarray, eye: np.ndarray | None = None) -> float:
+    """Farthest distance (m) of the points X [n, 3] (world) from X[0]; with a camera centre
+    ``eye`` [3], only the displacement across the line of sight from it to X[0]."""
+    d = X - X[0]
+    if eye is not None:
+        ray = (X[0] - eye) / np.linalg.norm(X[0] - eye)
+        d = d - (d @ ray)[:, None] * ray
+    return float(np.linalg.norm(d, axis=1).max())
 
 
 def _runs(x: np.ndarray) -> list[tuple[int, int]]:
@@ -296,9 +307,11 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
         refused = {}
         for k in holders:
             X = poses[start:end, :3, :3] @ evidence[k]["point"] + poses[start:end, :3, 3]
-            point_m = float(np.linalg.norm(X - X[0], axis=1).max())
-            hand_m = float(np.linalg.norm(hand_joints[start:end, k] - hand_joints[start, k],
-                                          axis=1).max())
+            # A hand the detector does not see clearly (behind the body) has a guessed depth
+            # in the initial motion: only its travel across the line of sight is evidence.
+            seen = float(np.median(confidence[start:end, k])) >= config.hand_clear_confidence
+            point_m = _travel(X, None if seen else camera.center)
+            hand_m = _travel(hand_joints[start:end, k], None if seen else camera.center)
             if point_m > config.hold_travel_ratio * hand_m + config.hold_travel_slack_m:
                 refused[HANDS[k]] = (f"the held point travels {point_m:.2f} m while the hand "
                                      f"moves {hand_m:.2f} m")
