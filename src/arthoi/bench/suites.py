@@ -66,7 +66,8 @@ def _matches(folder: Path, suite: Suite, category: str, seed: int) -> bool:
     from arthoi.priors.procedural.generator import GENERATOR_VERSION
 
     gen = scene.get("generator", {})
-    return (gen.get("version") == GENERATOR_VERSION and m.get("category") == category and m.get("seed") == seed
+    return (gen.get("version") == GENERATOR_VERSION
+            and m.get("category") == category and m.get("seed") == seed
             and gen.get("frames") == suite.frames
             and scene.get("image_size") == [suite.size, suite.size])
 
