@@ -435,8 +435,14 @@ def test_contacts_on_a_generated_scene_pick_the_holding_hand(fridge_run, fridge_
     held = c.active.any(1)
     assert np.isfinite(c.targets[c.active]).all() and np.isnan(c.targets[~c.active]).all()
     assert c.interaction[held].all()
-    # An initial hand that never moves cannot have carried the door's handle: refused.
-    still = find_contacts(obs, scene.camera, g, s1.labels, s1.joint.poses,
+    # A clearly seen initial hand that never moves cannot have carried the door's handle:
+    # refused. (Hidden, as the keypoints' confidence says here, its depth is a guess and only
+    # its travel across the line of sight counts; the door swings toward the camera.)
+    import dataclasses
+
+    seen = dataclasses.replace(obs, keypoints=dataclasses.replace(
+        obs.keypoints, confidence=np.ones_like(obs.keypoints.confidence)))
+    still = find_contacts(seen, scene.camera, g, s1.labels, s1.joint.poses,
                           np.repeat(hands[:1], len(hands), 0), cfg.stage2)
     assert not still.active.any()
     assert [set(gr["refused"]) for gr in still.grasps] == [
