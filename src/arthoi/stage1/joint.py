@@ -114,10 +114,12 @@ def fit_revolute(poses: np.ndarray, pts: np.ndarray, axis: np.ndarray | None = N
 
 
 def fit_prismatic(poses: np.ndarray, pts: np.ndarray) -> Joint:
+    """A slide fitted to per-frame poses [T, 4, 4] of the part (points pts [M, 3], world):
+    its direction the principal one of the part centre's travel, the distances that travel's
+    components."""
     centre = pts.mean(0)
     d = np.einsum("tij,j->ti", poses[:, :3, :3], centre) + poses[:, :3, 3] - centre
-    w, V = np.linalg.eigh(d.T @ d)
-    axis = V[:, -1]
+    axis = np.linalg.eigh(d.T @ d)[1][:, -1]
     dist = d @ axis
     axis, dist = _signed(axis, dist)
     model = np.stack([prismatic_pose(axis, s) for s in dist])
