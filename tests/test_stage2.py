@@ -151,6 +151,13 @@ def test_hold_evidence_tells_the_holding_hand_from_one_in_front():
     assert 0.8 < still["error"] <= 1.0 and still["followed"] < 0.1 * held["followed"]
     offset = hold_evidence(camera, poses, handle, idle + 40.0, 4, 12, cfg.hold_noise_px)
     assert offset["error"] == pytest.approx(still["error"])
+    # Its offset from the handle's path is the keypoints' noise (1.5 px); a hand that goes
+    # half way along does not hold, however its following error comes out.
+    assert held["offset_px"] < cfg.hold_noise_px
+    uv_all = camera.project(np.einsum("tij,j->ti", poses[:, :3, :3], handle) + poses[:, :3, 3])[0]
+    half = hold_evidence(camera, poses, handle, 0.5 * (uv_all + uv_all[4]), 4, 12,
+                         cfg.hold_noise_px)
+    assert half["offset_px"] > 1.5 * cfg.hold_noise_px
     # A hand whose keypoints are missing for most of the grasp gives no evidence.
     hidden = holder.copy()
     hidden[5:11] = np.nan
@@ -528,3 +535,41 @@ def test_travel_across_the_line_of_sight():
     assert np.isclose(_travel(X), 0.5)
     assert np.isclose(_travel(X, eye), 0.3)
     assert np.isclose(_travel(X[:2], eye), 0.0)
+
+
+def test_first_touch_finds_the_grip_behind_a_hand_seen_at_a_grazing_angle():
+    """A hand 3 cm above a table seen from a low eye hides the table ~14 cm beyond the grip;
+    the held point is the table under the hand. Seen face on, it is the surface seen."""
+    from scipy.spatial import cKDTree
+
+    from arthoi.stage2.contacts import first_touch
+
+    g = np.linspace(-0.5, 0.5, 201)
+    table = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    tree = cKDTree(np.concatenate([table, np.zeros((len(table), 1))], 1))  # z = 0, 5 mm grid
+    eye = np.array([-2.0, 0.0, 0.4])
+    hands = np.array([[0.0, 0.0, 0.03], [0.1, 0.2, 0.03]])
+    s = 0.4 / (0.4 - 0.03)
+    behind = eye + s * (hands - eye)  # where the lines of sight meet the table
+    assert np.allclose(behind[:, 2], 0) and (np.linalg.norm(behind - hands, axis=1) > 0.14).all()
+    held, out = first_touch(eye, behind, tree, 0.03)
+    foot = hands * [1, 1, 0]
+    assert np.abs(held - foot).max() < 0.006
+    assert (out[:, 2] > 0.9 * np.linalg.norm(out, axis=1)).all()  # the hand is above
+    # Face on (looking down): the surface seen, the hand toward the eye.
+    eye = np.array([0.0, 0.0, 2.0])
+    X = np.array([[0.1, 0.1, 0.0]])
+    held, out = first_touch(eye, X, tree, 0.03)
+    assert np.abs(held - X).max() < 0.004
+    assert out[0] / np.linalg.norm(out[0]) == pytest.approx([0, 0, 1], abs=0.05)
+
+
+def test_gap_across_the_line_of_sight():
+    """A hand's distance from its held point, whole or (depth a guess) across the line of
+    sight only."""
+    from arthoi.stage2.contacts import _gap
+
+    X = np.array([[0.0, 0.0, 2.0]] * 3)
+    H = np.array([[0.0, 0.0, 2.4], [0.1, 0.0, 2.0], [0.0, 0.3, 1.0]])
+    assert np.isclose(_gap(X, H), 0.4)
+    assert np.isclose(_gap(X, H, np.zeros(3)), 0.1)

@@ -759,11 +759,17 @@ class Stage2Config:
     nearest its keypoints, if they are within this distance."""
     hold_noise_px: float = 2.0
     """The hand keypoints' own noise (pixels per frame), added to the held point's image
-    motion in the denominator of a hand's following error."""
+    motion in the denominator of a hand's following error; a second hand holds only when it
+    stays within this (mean) of the path its held point's projection takes."""
     hold_error: float = 0.5
     """A second hand holds too when its following error (the share of the held point's image
     motion it did not follow; 0 follows, 1 stays still) is at most this; the hand that
     follows the most of its point's motion (pixels) always holds."""
+    hold_gap_m: float = 0.25
+    """A hand holds only if the initial motion's hand is within this of its held point
+    (median over the grasp; across the line of sight when it is not clearly seen, its depth a
+    guess): on the standard suite's true objects the holding hands are 0.04-0.20 m from
+    theirs, the others 0.30-0.53 m (a hand hanging in front of the door)."""
     hold_travel_ratio: float = 3.0
     """A holding hand is refused when its held point travels (metres, over the grasp) more than
     this many times the initial motion's hand plus ``hold_travel_slack_m``: the object's
@@ -784,11 +790,17 @@ class Stage2Config:
     """...and by at most this many frames each way."""
     grasp_gap_frames: int = 6
     """Runs of moving frames separated by at most this many still frames are one grasp."""
+    hand_surface_m: float = 0.03
+    """A hand seen in front of the part lies within this of its surface: along the lines of
+    sight through the hand, the held point is the part's surface nearest the first point
+    this close to it (on a box's top seen from the side, the surface seen behind the hand
+    is 15-20 cm beyond the grip)."""
     max_lift_pixels: int = 48
     """Contact pixels lifted onto the object per hand and frame (a spread subset)."""
     target_offset_m: float = 0.015
-    """Targets sit this far off the part's surface toward the camera: the nearest palm vertex
-    is drawn there, so the hand rests on the part rather than sinking into it."""
+    """Targets sit this far off the part's surface on the hand's side (toward the camera for a
+    hidden hand): the nearest palm vertex is drawn there, so the hand rests on the part
+    rather than sinking into it."""
 
     # The optimisation (SPEC §3.3.3).
     iterations: int = 150
@@ -852,10 +864,10 @@ class Stage2Config:
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage2.{name} must be in (0, 1), got {getattr(self, name)}")
         for name in ("hand_radius_scale", "hand_min_radius_px", "hold_reach_px",
-                     "hold_error", "release_px", "hold_travel_ratio",
+                     "hold_error", "release_px", "hold_travel_ratio", "hold_gap_m",
                      "learning_rate", "silhouette_sigma_px", "prior_sigma_rad", "prior_sigma_m",
                      "contact_sigma_m", "sdf_spacing_m", "foot_contact_height_m",
-                     "grasp_max_deg", "grasp_keep_contact_m"):
+                     "grasp_max_deg", "grasp_keep_contact_m", "hand_surface_m"):
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage2.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_keypoints", "w_silhouette", "w_prior", "w_contact", "w_collision",

@@ -8,8 +8,9 @@ or the part pixels nearest the hand when it is hidden, intersected with the part
 P(t) and taken back to the part's frame (median over the grasp). A hand holds the part when
 its keypoints follow that point's projection while the part moves (``hold_evidence``):
 overlap in the image alone is not enough, a hand hanging in front of a door overlaps it
-without holding it. The hand that follows most of the point's motion holds; the other too
-when it also follows closely (a box carried in two hands); neither when its held point
+without holding it. Of the hands near their held points in 3D (the initial motion's hand
+within ``hold_gap_m``), the one that follows most of the point's motion holds; the other too
+when it also follows closely, within the keypoints' noise (a box carried in two hands); neither when its held point
 travels far more than the initial motion's hand (a Stage-I motion the hand did not make;
 across the line of sight only when the hand is hidden, its depth a guess).
 A hold spans the grasp, trimmed where the hand has left the point and extended while it stays
@@ -23,6 +24,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from arthoi.geometry import invert_se3
 
@@ -129,6 +131,16 @@ def _travel(X: np.ndarray, eye: np.ndarray | None = None) -> float:
     return float(np.linalg.norm(d, axis=1).max())
 
 
+def _gap(X: np.ndarray, H: np.ndarray, eye: np.ndarray | None = None) -> float:
+    """Median distance (m) from the points X [n, 3] to the hand positions H [n, 3] (world);
+    with a camera centre ``eye`` [3], only across each line of sight from it to X."""
+    d = H - X
+    if eye is not None:
+        ray = (X - eye) / np.linalg.norm(X - eye, axis=1, keepdims=True)
+        d = d - (d * ray).sum(1, keepdims=True) * ray
+    return float(np.median(np.linalg.norm(d, axis=1)))
+
+
 def _runs(x: np.ndarray) -> list[tuple[int, int]]:
     """[start, end) of each run of True in x [T]."""
     d = np.diff(np.concatenate([[0], x.astype(int), [0]]))
@@ -160,7 +172,8 @@ def hold_evidence(camera, poses: np.ndarray, point: np.ndarray, centres: np.ndar
     the frame the grasp starts at matters. ``followed`` = mean over the same frames of
     |p - p̄| - |h - p - o| (pixels): how much of the point's image motion the hand went
     along with; a point near the hinge barely moves, so a hand beside it follows little
-    however still it is.
+    however still it is. ``offset_px`` = mean |h - p - o| over those frames: within the
+    keypoints' noise for a hand that holds, whatever the point's motion.
 
     Args:
         poses: [T, 4, 4] the part's motion; point: [3] in the part's initial-state frame.
@@ -178,7 +191,8 @@ def hold_evidence(camera, poses: np.ndarray, point: np.ndarray, centres: np.ndar
     travel = float(np.linalg.norm(uv[start:end] - uv[start], axis=1).max())
     residual = np.full(len(uv), np.inf)
     if len(seen) < max(2, (end - start) // 2):  # hidden most of the grasp: no evidence
-        return {"error": np.inf, "followed": -np.inf, "travel": travel, "residual": residual}
+        return {"error": np.inf, "followed": -np.inf, "offset_px": np.inf, "travel": travel,
+                "residual": residual}
     offset = np.median(centres[seen] - uv[seen], axis=0)
     found = np.isfinite(centres).all(1)
     residual[found] = np.linalg.norm(centres[found] - uv[found] - offset, axis=1)
@@ -186,7 +200,8 @@ def hold_evidence(camera, poses: np.ndarray, point: np.ndarray, centres: np.ndar
     keep = np.argsort(residual[seen])[:max(2, int(np.ceil(len(seen) * 2 / 3)))]
     r, m = residual[seen][keep], spread[keep]
     return {"error": float(r.sum() / (m.sum() + len(keep) * noise_px)),
-            "followed": float((m - r).mean()), "travel": travel, "residual": residual}
+            "followed": float((m - r).mean()), "offset_px": float(r.mean()),
+            "travel": travel, "residual": residual}
 
 
 def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
@@ -224,6 +239,35 @@ def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
     return s, e
 
 
+def first_touch(eye: np.ndarray, X: np.ndarray, tree, radius: float, step: float = 0.005,
+                reach: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+    """Where a hand seen in front of a surface touches it.
+
+    Along each line of sight from ``eye`` [3] to X [M, 3] (the surface seen behind the hand),
+    the first point within ``radius`` of the surface (points in ``tree``, a cKDTree) is where
+    a hand that thick lying on the surface would be; the held point is the surface point
+    nearest it. Seen face on this is X itself; at a grazing angle (a hand on a box's top
+    seen from the side) the surface behind the hand lies far beyond the grip.
+
+    Returns the held points [M, 3] and the directions [M, 3] from them toward the hand.
+    """
+    d = X - eye
+    length = np.linalg.norm(d, axis=1)
+    u = d / length[:, None]
+    back = np.arange(0.0, reach + step, step)  # distance before X along the line of sight
+    S = X[:, None] - back[None, :, None] * u[:, None]
+    dist, idx = tree.query(S.reshape(-1, 3))
+    near = (dist.reshape(len(X), -1) <= radius) & (back[None] < length[:, None])
+    near[:, 0] = True
+    k = near.shape[1] - 1 - np.argmax(near[:, ::-1], axis=1)  # the farthest from X
+    rows = np.arange(len(X))
+    held = np.where((k == 0)[:, None], X, tree.data[idx.reshape(len(X), -1)[rows, k]])
+    out = S[rows, k] - held
+    flat = np.linalg.norm(out, axis=1) < 1e-9  # face on: the hand is toward the eye
+    out[flat] = -u[flat]
+    return held, out
+
+
 def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
                   hand_joints: np.ndarray, config, full_view=None) -> ContactTargets:
     """Contact frames and 3D targets.
@@ -258,15 +302,21 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
     moving = moving_frames(progress(poses, part.means[::max(len(part) // 500, 1)]),
                            config.state_moving_fraction, config.moving_window_frames)
     inv = invert_se3(np.asarray(poses, np.float64))
+    tree = cKDTree(part.means)
     rng = np.random.default_rng(0)
 
-    def lift(t: int, k: int) -> np.ndarray | None:
-        """The hand's held point at frame t in the part's frame: the visible part under its
-        region, else (hidden hand) the part pixels nearest its centre, within reach."""
+    def lift(t: int, k: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The hand's held point at frame t in the part's frame and the unit direction from
+        it toward the hand: the part under the hand's region, where the hand touches it along
+        those lines of sight (``first_touch``) when the hand is clearly seen (else it may be
+        behind the part: the part seen there), or (no such pixels) the visible part pixels
+        nearest the hand's centre, within reach; a hand not clearly seen is toward the
+        camera."""
         if not np.isfinite(centres[t, k]).all() or not visible[t].any():
             return None
         under = regions[t, k] & visible[t]
-        if under.sum() >= config.min_contact_pixels:
+        seen = under.sum() >= config.min_contact_pixels
+        if seen:
             ys, xs = np.nonzero(under)
             if len(ys) > config.max_lift_pixels:
                 pick = rng.choice(len(ys), config.max_lift_pixels, replace=False)
@@ -284,8 +334,15 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
         good[good] &= labels[hit[good]]
         if not good.any():
             return None
-        X = np.median(_backproject(camera, px[good], z[good]), 0)
-        return inv[t, :3, :3] @ X + inv[t, :3, 3]
+        X = _backproject(camera, px[good], z[good]) @ inv[t, :3, :3].T + inv[t, :3, 3]
+        eye = inv[t, :3, :3] @ camera.center + inv[t, :3, 3]
+        if seen and confidence[t, k] >= config.hand_clear_confidence:
+            X, out = first_touch(eye, X, tree, config.hand_surface_m)
+        else:
+            out = eye - X
+        out = out / np.linalg.norm(out, axis=1, keepdims=True)
+        mean_out = out.mean(0)
+        return np.median(X, 0), mean_out / max(np.linalg.norm(mean_out), 1e-12)
 
     active = np.zeros((T, 2), bool)
     local = np.full((T, 2, 3), np.nan)
@@ -297,13 +354,21 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
             if not lifts:
                 evidence.append(None)
                 continue
-            point = np.median(np.stack(lifts), 0)
+            point = np.median(np.stack([x[0] for x in lifts]), 0)
+            out = np.mean([x[1] for x in lifts], 0)
             ev = hold_evidence(camera, poses, point, centres[:, k], start, end,
                                config.hold_noise_px)
-            evidence.append(ev | {"point": point})
-        best = int(np.argmax([ev["followed"] if ev else -np.inf for ev in evidence]))
-        holders = [k for k in range(2) if evidence[k] is not None and (
-            k == best or evidence[k]["error"] <= config.hold_error)]
+            X = poses[start:end, :3, :3] @ point + poses[start:end, :3, 3]
+            seen = float(np.median(confidence[start:end, k])) >= config.hand_clear_confidence
+            gap = _gap(X, hand_joints[start:end, k], None if seen else camera.center)
+            evidence.append(ev | {"point": point, "out": out / max(np.linalg.norm(out), 1e-12),
+                                  "gap": gap})
+        near = [k for k in range(2)
+                if evidence[k] is not None and evidence[k]["gap"] <= config.hold_gap_m]
+        best = max(near, key=lambda k: evidence[k]["followed"], default=None)
+        holders = [k for k in near if k == best or (
+            evidence[k]["error"] <= config.hold_error
+            and evidence[k]["offset_px"] <= config.hold_noise_px)]
         refused = {}
         for k in holders:
             X = poses[start:end, :3, :3] @ evidence[k]["point"] + poses[start:end, :3, 3]
@@ -321,16 +386,14 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
                              config.max_hold_frames,
                              confidence[:, k] >= config.hand_clear_confidence)
             active[s:e, k] = True
-            local[s:e, k] = evidence[k]["point"]
+            local[s:e, k] = evidence[k]["point"] + config.target_offset_m * evidence[k]["out"]
         grasps.append({"frames": [start, end], "holders": [HANDS[k] for k in holders],
                        "refused": refused,
                        "evidence": {HANDS[k]: None if ev is None else {
                            "error": float(ev["error"]), "followed_px": float(ev["followed"]),
+                           "offset_px": float(ev["offset_px"]), "gap_m": ev["gap"],
                            "travel_px": float(ev["travel"])}
                            for k, ev in enumerate(evidence)}})
     targets = np.einsum("tij,tkj->tki", poses[:, :3, :3], local) + poses[:, None, :3, 3]
-    toward = camera.center - targets
-    targets = targets + config.target_offset_m * toward / np.linalg.norm(
-        toward, axis=-1, keepdims=True)
     return ContactTargets(moving | active.any(1), active, targets, local, pixels * active,
                           grasps)
