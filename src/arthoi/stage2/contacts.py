@@ -10,9 +10,11 @@ its keypoints follow that point's projection while the part moves (``hold_eviden
 overlap in the image alone is not enough, a hand hanging in front of a door overlaps it
 without holding it. Of the hands near their held points in 3D (the initial motion's hand
 within ``hold_gap_m``), the one that follows most of the point's motion holds; the other too
-when it also follows closely, within the keypoints' noise (a box carried in two hands); neither when its held point
-travels far more than the initial motion's hand (a Stage-I motion the hand did not make;
-across the line of sight only when the hand is hidden, its depth a guess).
+when it also follows closely, within the keypoints' noise (a box carried in two hands);
+neither when its held point travels far more than the initial motion's hand (a Stage-I
+motion the hand did not make; across the line of sight only when the hand is hidden, its
+depth a guess). A hand clearly seen in front of the part grips it where it would touch it
+along its lines of sight (``first_touch``), not at the surface seen behind it.
 A hold spans the grasp, trimmed where the hand has left the point and extended while it stays
 there (approach and release). Targets are the held points moved with the part. Frames:
 world; pixels OpenCV.
