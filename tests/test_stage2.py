@@ -442,15 +442,22 @@ def test_contacts_on_a_generated_scene_pick_the_holding_hand(fridge_run, fridge_
     held = c.active.any(1)
     assert np.isfinite(c.targets[c.active]).all() and np.isnan(c.targets[~c.active]).all()
     assert c.interaction[held].all()
-    # A clearly seen initial hand that never moves cannot have carried the door's handle:
-    # refused. (Hidden, as the keypoints' confidence says here, its depth is a guess and only
-    # its travel across the line of sight counts; the door swings toward the camera.)
+    # A clearly seen initial hand that never moves cannot have carried the door's handle: it
+    # is far from the handle over the grasp, and (were it near) refused on its travel.
+    # (Hidden, as the keypoints' confidence says here, its depth is a guess and only its
+    # travel across the line of sight counts; the door swings toward the camera.)
     import dataclasses
 
     seen = dataclasses.replace(obs, keypoints=dataclasses.replace(
         obs.keypoints, confidence=np.ones_like(obs.keypoints.confidence)))
-    still = find_contacts(seen, scene.camera, g, s1.labels, s1.joint.poses,
-                          np.repeat(hands[:1], len(hands), 0), cfg.stage2)
+    frozen = np.repeat(hands[:1], len(hands), 0)
+    still = find_contacts(seen, scene.camera, g, s1.labels, s1.joint.poses, frozen,
+                          cfg.stage2)
+    assert not still.active.any()
+    for gr, ref in zip(still.grasps, c.grasps):
+        assert all(gr["evidence"][h]["gap_m"] > cfg.stage2.hold_gap_m for h in ref["holders"])
+    anywhere = dataclasses.replace(cfg.stage2, hold_gap_m=10.0)
+    still = find_contacts(seen, scene.camera, g, s1.labels, s1.joint.poses, frozen, anywhere)
     assert not still.active.any()
     assert [set(gr["refused"]) for gr in still.grasps] == [
         set(gr["holders"]) for gr in c.grasps]
