@@ -783,11 +783,9 @@ class Stage2Config:
     """Hand keypoints at least this confident (their mean) show the hand itself: only there
     does a hand away from the held point end a hold early (a hidden hand's keypoints are
     guesses)."""
-    release_px: float = 4.0
+    release_px: float = 6.0
     """A grasp extends to frames before and after the motion while the hand stays within this
-    many pixels more than at the grasp's end of the held point's projection (twice the
-    keypoints' noise; on the standard suite's true objects 6 px held 66 hand-frames beyond the
-    truth and missed 24, 4 px 49 and 25, 3 px 36 and 40)."""
+    many pixels more than at the grasp's end of the held point's projection."""
     max_hold_frames: int = 8
     """...and by at most this many frames each way."""
     grasp_gap_frames: int = 6
