@@ -123,24 +123,26 @@ def hand_centres_2d(keypoints, min_confidence: float = 0.05
     return out, confidence
 
 
+def _across_sight(d: np.ndarray, X: np.ndarray, eye: np.ndarray | None) -> np.ndarray:
+    """Displacements d [n, 3] at points X [n, 3] (or one point [3]); with a camera centre
+    ``eye`` [3], only their part across the line of sight from it to X (None: d)."""
+    if eye is None:
+        return d
+    ray = X - eye
+    ray = ray / np.linalg.norm(ray, axis=-1, keepdims=True)
+    return d - (d * ray).sum(-1, keepdims=True) * ray
+
+
 def _travel(X: np.ndarray, eye: np.ndarray | None = None) -> float:
     """Farthest distance (m) of the points X [n, 3] (world) from X[0]; with a camera centre
     ``eye`` [3], only the displacement across the line of sight from it to X[0]."""
-    d = X - X[0]
-    if eye is not None:
-        ray = (X[0] - eye) / np.linalg.norm(X[0] - eye)
-        d = d - (d @ ray)[:, None] * ray
-    return float(np.linalg.norm(d, axis=1).max())
+    return float(np.linalg.norm(_across_sight(X - X[0], X[0], eye), axis=1).max())
 
 
 def _gap(X: np.ndarray, H: np.ndarray, eye: np.ndarray | None = None) -> float:
     """Median distance (m) from the points X [n, 3] to the hand positions H [n, 3] (world);
     with a camera centre ``eye`` [3], only across each line of sight from it to X."""
-    d = H - X
-    if eye is not None:
-        ray = (X - eye) / np.linalg.norm(X - eye, axis=1, keepdims=True)
-        d = d - (d * ray).sum(1, keepdims=True) * ray
-    return float(np.median(np.linalg.norm(d, axis=1)))
+    return float(np.median(np.linalg.norm(_across_sight(H - X, X, eye), axis=1)))
 
 
 def _runs(x: np.ndarray) -> list[tuple[int, int]]:
@@ -361,10 +363,13 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
             ev = hold_evidence(camera, poses, point, centres[:, k], start, end,
                                config.hold_noise_px)
             X = poses[start:end, :3, :3] @ point + poses[start:end, :3, 3]
+            # A hand the detector does not see clearly (behind the body) has a guessed depth
+            # in the initial motion: only what is across the line of sight is evidence.
             seen = float(np.median(confidence[start:end, k])) >= config.hand_clear_confidence
-            gap = _gap(X, hand_joints[start:end, k], None if seen else camera.center)
+            eye = None if seen else camera.center
             evidence.append(ev | {"point": point, "out": out / max(np.linalg.norm(out), 1e-12),
-                                  "gap": gap})
+                                  "path": X, "eye": eye,
+                                  "gap": _gap(X, hand_joints[start:end, k], eye)})
         near = [k for k in range(2)
                 if evidence[k] is not None and evidence[k]["gap"] <= config.hold_gap_m]
         best = max(near, key=lambda k: evidence[k]["followed"], default=None)
@@ -373,12 +378,8 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
             and evidence[k]["offset_px"] <= config.hold_noise_px)]
         refused = {}
         for k in holders:
-            X = poses[start:end, :3, :3] @ evidence[k]["point"] + poses[start:end, :3, 3]
-            # A hand the detector does not see clearly (behind the body) has a guessed depth
-            # in the initial motion: only its travel across the line of sight is evidence.
-            seen = float(np.median(confidence[start:end, k])) >= config.hand_clear_confidence
-            point_m = _travel(X, None if seen else camera.center)
-            hand_m = _travel(hand_joints[start:end, k], None if seen else camera.center)
+            point_m = _travel(evidence[k]["path"], evidence[k]["eye"])
+            hand_m = _travel(hand_joints[start:end, k], evidence[k]["eye"])
             if point_m > config.hold_travel_ratio * hand_m + config.hold_travel_slack_m:
                 refused[HANDS[k]] = (f"the held point travels {point_m:.2f} m while the hand "
                                      f"moves {hand_m:.2f} m")
