@@ -84,33 +84,18 @@ def test_later_queries_are_tracked_backward(moving_clip):
     assert (tracks.query_frame == t_q).all()
 
 
-def _drifting_clip(box: tuple[int, int, int, int], changed: bool = False) -> np.ndarray:
-    """16 frames of a texture drifting right by 0.4 px/frame; a flat grey rectangle covers
-    box = (y0, y1, x0, x1) on frames 5-9 only. With ``changed``, from frame 10 the surface
-    that was under it looks different (blended 45 % with another texture, as a surface that
-    turned while hidden would: the NCC of its old template there is ~0.75, below
-    ``ncc_min``)."""
+def _occluded_clip():
+    """A texture drifting right by 0.4 px/frame; a flat grey rectangle covers x in [34, 66),
+    y in [28, 68) on frames 5-9 only."""
     tex = _texture(1, size=H + 32)  # larger than the frame: new texture drifts into view
-    y0, y1, x0, x1 = box
-    after = tex.copy()
-    if changed:
-        # The rectangle's footprint in texture coordinates on frames 5-9 (x drifts 2-3.6 px).
-        sl = np.s_[16 + y0:16 + y1, 16 + x0 - 3:16 + x1 - 2]
-        after[sl] = 0.55 * tex[sl] + 0.45 * _texture(7, size=H + 32)[sl]
-    frames = []
-    for t in range(16):
-        img = cv2.warpAffine(after if t >= 10 else tex,
-                             np.float32([[1, 0, 0.4 * t - 16], [0, 1, -16]]), (W, H),
+    frames, T = [], 16
+    for t in range(T):
+        img = cv2.warpAffine(tex, np.float32([[1, 0, 0.4 * t - 16], [0, 1, -16]]), (W, H),
                              flags=cv2.INTER_CUBIC)
         if 5 <= t <= 9:
-            img[y0:y1, x0:x1] = 90.0
+            img[28:68, 34:66] = 90.0
         frames.append(_rgb(img))
     return np.stack(frames)
-
-
-def _occluded_clip():
-    """The drifting texture, x in [34, 66), y in [28, 68) covered on frames 5-9."""
-    return _drifting_clip((28, 68, 34, 66))
 
 
 def test_occlusion_marked_and_recovered():
@@ -135,32 +120,6 @@ def test_occlusion_marked_and_recovered():
     assert np.median(epe[11:, hidden]) < 0.3
     # Points far from the square are never disturbed.
     assert tracks.visible[:, far].all() and epe[:, far].max() < 0.3
-
-
-def test_neighbours_vouch_for_a_point_that_changed_while_hidden():
-    frames = _drifting_clip((38, 58, 38, 58), changed=True)
-    ys, xs = np.mgrid[10:88:4, 10:80:4]
-    q0 = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
-    q = np.concatenate([np.zeros((len(q0), 1)), q0], 1)
-    truth = q0[None] + np.array([0.4, 0.0]) * np.arange(len(frames))[:, None, None]
-    x, y = truth[..., 0], truth[..., 1]
-    covered = (x > 40) & (x < 55.5) & (y > 40) & (y < 55.5)
-    covered[:5] = covered[10:] = False
-    hidden = covered.any(0)
-    assert hidden.sum() >= 9
-    on = track_points(frames, q)
-    off = track_points(frames, q, config=TrackConfig(vouch_ncc_min=0.0))
-    for tracks in (on, off):
-        assert not tracks.visible[covered].any()  # a flat occluder is never vouched for
-    # Without vouching few changed points come back (their template matches too loosely),
-    # and the search that finds some puts them on look-alikes; with it, more come back, at
-    # their neighbours' place, and keep their fresh template (full confidence afterwards).
-    back_on, back_off = on.visible[11:, hidden], off.visible[11:, hidden]
-    assert back_on.mean() > back_off.mean() + 0.15
-    err_on = np.linalg.norm(on.xy - truth, axis=-1)[11:, hidden]
-    err_off = np.linalg.norm(off.xy - truth, axis=-1)[11:, hidden]
-    assert np.median(err_on[back_on]) < 0.4 < np.median(err_off[back_off])
-    assert np.median(on.confidence[11:, hidden][back_on]) > 0.9
 
 
 def _shadow_clip(T: int = 16) -> tuple[np.ndarray, np.ndarray]:

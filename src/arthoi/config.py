@@ -152,18 +152,6 @@ class TrackConfig:
     reacquire_ncc_min: float = 0.9
     """Smallest template-matching score that re-acquires a lost track (stricter than
     ``ncc_min``: a wrong match is worse than a missed one)."""
-    vouch_ncc_min: float = 0.6
-    """A lost track whose neighbours agree on its position (``vouch_min_votes``,
-    ``vouch_spread_px``) is visible there again, with its template re-taken, when the old
-    template matches there (unrefined) with at least this NCC and its centre passes
-    ``centre_ncc_min``. On the exact positions of the standard suite's moving parts, 80 % of
-    the visible points and 6 % of those behind the person reach 0.6 (69 % and 1 % reach
-    ``ncc_min``): a surface that turned while hidden no longer matches its stale template
-    well, an occluder matches it far worse. 0 disables."""
-    vouch_min_votes: int = 4
-    """Neighbour votes needed to vouch for a lost track's position..."""
-    vouch_spread_px: float = 1.0
-    """...and their largest spread (median distance from their median, pixels)."""
     neighbours: int = 8
     """Neighbour tracks (seeded on the same frame) that predict a lost track's position and
     check a visible one's coherence."""
@@ -231,10 +219,6 @@ class TrackConfig:
             raise ArthoiError("tracks.search_prior must be >= 0")
         if self.neighbour_radius_px <= 0 or self.coherence_px <= 0:
             raise ArthoiError("tracks.neighbour_radius_px and coherence_px must be > 0")
-        if not 0 <= self.vouch_ncc_min <= 1 or self.vouch_min_votes < 1 \
-                or self.vouch_spread_px <= 0:
-            raise ArthoiError("tracks.vouch_ncc_min must be in [0, 1], vouch_min_votes >= 1 "
-                              "and vouch_spread_px > 0")
         if self.max_shape_change <= 0:
             raise ArthoiError("tracks.max_shape_change must be > 0")
         if not 1 < self.reanchor_stretch <= self.max_affine_stretch:

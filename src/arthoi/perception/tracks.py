@@ -28,10 +28,7 @@ The default tracker (:func:`track_points`) works per frame step t-1 -> t:
    (each carries the offset to it with its own affine warp) and, separately, carried along
    the dense DIS optical flow; the warped template is refined from the first and searched
    for around both, and a match above ``reacquire_ncc_min`` is refined and verified as in
-   2-3. A point covered by the arm for a few frames comes back when it reappears. A lost
-   point whose neighbours agree closely on where it is comes back on a looser match there
-   (``vouch_ncc_min``) and with a fresh template: its surface may have turned while it was
-   hidden, and no longer look like the old one.
+   2-3. A point covered by the arm for a few frames comes back when it reappears.
 5. On grid runs, grid cells of the tracked region left without a visible track are *re-seeded*
    every ``reseed_every`` frames; those tracks are followed forward and backward in time.
 
@@ -801,7 +798,7 @@ class _Tracker:
         flow = self._flow(tp, t)
         by_flow = prev + np.stack([_sample(flow[c], prev) for c in range(2)], -1)
         self.flow_xy[ids] = by_flow
-        by_votes, A, voted, spread = self._predict_from_neighbours(ids, last_good, t)
+        by_votes, A, voted = self._predict_from_neighbours(ids, last_good, t)
         pred = np.where(voted[:, None], by_votes, by_flow)
         self.xy[t, ids] = pred
         self.affine[t, ids] = A
@@ -810,24 +807,13 @@ class _Tracker:
         # one-dimensional texture such as wood grain).
         inside = self._inside(pred)
         self._refine_and_accept(ids[inside], t, pred[inside], A[inside])
-        if cfg.reacquire:
-            self._search_and_accept(ids, by_votes, voted, by_flow, A, last_good, t)
-        if cfg.vouch_ncc_min > 0:
-            # Only where the whole window is in the frame: outside it, nothing is compared.
-            r = cfg.template_radius
-            whole = self._inside(pred - r) & self._inside(pred + r)
-            vouched = voted & (spread <= cfg.vouch_spread_px) & whole & ~self.visible[t, ids]
-            self._accept_vouched(ids[vouched], t)
-
-    def _search_and_accept(self, ids, by_votes, voted, by_flow, A, last_good, t) -> None:
-        """Template search around both predictions of lost tracks (:meth:`_step_lost`); the
-        best match above ``reacquire_ncc_min`` is refined and verified."""
-        cfg = self.cfg
+        if not cfg.reacquire:
+            return
         # The flow's error grows while a track is lost: search wider the longer it has been.
         wide = np.minimum(cfg.search_radius_px + np.ceil(cfg.search_growth_px *
                                                          np.abs(t - last_good)),
                           cfg.search_radius_max_px).astype(int)
-        best = np.zeros_like(by_flow)
+        best = np.zeros_like(pred)
         score = np.full(len(ids), -np.inf)
         for centre, radius, use in ((by_votes, np.full(len(ids), cfg.search_radius_px), voted),
                                     (by_flow, wide, np.ones(len(ids), bool))):
@@ -839,36 +825,6 @@ class _Tracker:
             best[k[better]], score[k[better]] = cand[better], sc[better]
         hit = score >= cfg.reacquire_ncc_min
         self._refine_and_accept(ids[hit], t, best[hit], A[hit])
-
-    def _accept_vouched(self, ids: np.ndarray, t: int) -> None:
-        """Accept lost tracks whose neighbours agree on where they are (``xy[t]``, their
-        votes' median, and ``affine[t]``) when the template there still looks like the point
-        (NCC >= ``vouch_ncc_min``, unrefined) and its centre passes the usual checks; their
-        template is re-taken there.
-
-        A surface that turns while its point is hidden (the door swinging behind the arm)
-        no longer looks like the point's stale template, and the refinement, pulled by the
-        difference, wanders off it; but where the neighbours put it, a loose match still
-        tells the surface from an occluder (an arm or a flat patch matches the template far
-        worse). The fresh template keeps the track from then on (its error: the votes'
-        spread, not growing with time).
-        """
-        if len(ids) == 0:
-            return
-        cfg = self.cfg
-        xy, A = self.xy[t, ids], self.affine[t, ids]
-        occ = None if self.images.occluder is None else self.images.occluder[t]
-        _, _, ncc, centre, seen = _align(self.images.smooth[t], self.templates, ids, xy,
-                                         A @ _inv2(self.anchor_G[ids]), 0, cfg.centre_radius,
-                                         cfg.robust_sigmas, cfg.robust_floor, occ)
-        ok = (ncc >= cfg.vouch_ncc_min) & (centre >= max(cfg.centre_ncc_min, cfg.vouch_ncc_min)) \
-            & (seen >= cfg.min_unoccluded) & self.images.unoccluded(t, xy)
-        ids = ids[ok]
-        self.visible[t, ids] = True
-        # Half weight: a loose match, and a position no better than the votes.
-        self.conf[t, ids] = 0.5 * np.clip(ncc[ok], 0.0, 1.0)
-        self.flow_xy[ids] = xy[ok]
-        self._set_anchor(ids, np.full(len(ids), t))
 
     def _inside(self, xy: np.ndarray) -> np.ndarray:
         return (xy[:, 0] >= 0) & (xy[:, 0] <= self.W - 1) & (xy[:, 1] >= 0) & \
@@ -916,12 +872,10 @@ class _Tracker:
 
     def _predict_from_neighbours(self, ids, last_good, t):
         """Position [n, 2] and affine [n, 2, 2] of tracks at t: the median of their neighbours'
-        votes (where they were last seen, when no neighbour is visible); [n] bool, whether
-        neighbours voted; and [n] the votes' spread (median distance from their median, px;
-        inf with fewer than ``vouch_min_votes`` votes)."""
+        votes (where they were last seen, when no neighbour is visible); and [n] bool, whether
+        neighbours voted."""
         pred = self.xy[last_good, ids].copy()
         A = self.affine[last_good, ids].copy()
-        spread = np.full(len(ids), np.inf)
         votes, affines, valid = self._neighbour_votes(ids, t)
         has = valid.any(1)
         if has.any():
@@ -929,9 +883,7 @@ class _Tracker:
             a = np.where(valid[has, :, None, None], affines[has], np.nan)
             pred[has] = np.nanmedian(v, axis=1)
             A[has] = np.nanmedian(a, axis=1)
-            d = np.nanmedian(np.linalg.norm(v - pred[has][:, None], axis=-1), axis=1)
-            spread[has] = np.where(valid[has].sum(1) >= self.cfg.vouch_min_votes, d, np.inf)
-        return pred, A, has, spread
+        return pred, A, has
 
     def _search(self, ids, pred, A, t, radius):
         """NCC template search within radius [n] px of pred [n, 2], the nearest of similar
