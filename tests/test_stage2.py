@@ -580,3 +580,59 @@ def test_gap_across_the_line_of_sight():
     H = np.array([[0.0, 0.0, 2.4], [0.1, 0.0, 2.0], [0.0, 0.3, 1.0]])
     assert np.isclose(_gap(X, H), 0.4)
     assert np.isclose(_gap(X, H, np.zeros(3)), 0.1)
+
+
+def test_hands_deep_in_the_object_are_turned_out_at_the_wrist():
+    """A block just below the hanging right hand's wrist holds its fingers: the turn-out
+    leaves far less of the hand inside by turning the wrist alone; a frame where the block is
+    away is left as it was."""
+    import trimesh
+
+    from arthoi.body import load_body_model
+    from arthoi.config import Stage2Config
+    from arthoi.stage2.optimise import turn_hands_out
+    from arthoi.stage2.sdf import ObjectSDF
+
+    body = load_body_model("anny")
+    T = 2
+    motion = _standing_motion(body, T)
+    hand = torch.as_tensor(body.hand_vertex_ids("right"))
+    wrist = body.joint_index(body.hand_joint_names("right")[0])
+    with torch.no_grad():
+        out0 = body.forward(motion.params)
+    w = out0.joints[0, wrist].numpy()
+    block = trimesh.creation.box((0.4, 0.4, 0.3))
+    block.apply_translation([w[0], w[1], w[2] - 0.03 - 0.15])  # top face 3 cm below the wrist
+    sdf = ObjectSDF.from_meshes(None, block, spacing=0.005)  # a moving part...
+    poses = np.tile(np.eye(4), (T, 1, 1))
+    poses[1, :3, 3] = [5.0, 0.0, 0.0]  # ...elsewhere on frame 1
+    P = torch.as_tensor(poses, dtype=torch.float32)
+    cfg = Stage2Config()
+
+    def inside(params):
+        with torch.no_grad():
+            V = body.forward(params, vertex_ids=hand).vertices
+        return torch.relu(cfg.collision_margin_m - sdf(V, P)).sum(1).numpy()
+
+    before = inside(motion.params)
+    assert before[0] > 1.0 and before[1] == 0.0  # > 1 m of summed depth: the fingers are in
+    p = turn_hands_out(body, motion.params, sdf, P, cfg)
+    after = inside(p)
+    assert after[0] < 0.2 * before[0]
+    with torch.no_grad():
+        out1 = body.forward(p)
+    # Only the right wrist's rotation changed: every joint up to the wrist stays, frame 1 too.
+    changed = np.flatnonzero((p.body_pose != motion.params.body_pose).any(-1).any(0).numpy())
+    assert changed.tolist() == [wrist - 1]
+    assert torch.equal(p.body_pose[1], motion.params.body_pose[1])
+    fingers = set(body.hand_joint_names("right")[1:])
+    keep = [i for i, n in enumerate(body.joint_names) if n not in fingers]
+    np.testing.assert_allclose(out1.joints[:, keep].numpy(), out0.joints[:, keep].numpy(),
+                               atol=1e-5)
+    # Turned no further than allowed about each axis.
+    from scipy.spatial.transform import Rotation
+
+    turn = (Rotation.from_rotvec(motion.params.body_pose[0, wrist - 1].double().numpy()).inv()
+            * Rotation.from_rotvec(p.body_pose[0, wrist - 1].double().numpy())).as_rotvec()
+    assert np.linalg.norm(turn) <= np.radians(cfg.turn_hands_max_deg) * np.sqrt(3) + 1e-6
+    assert np.linalg.norm(turn) > np.radians(10)

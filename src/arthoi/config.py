@@ -834,6 +834,14 @@ class Stage2Config:
     """L_c: sum of max(0, delta - sdf) over body vertices, per frame (metres)."""
     collision_margin_m: float = 0.005
     """delta: body vertices keep this far outside the object."""
+    turn_hands_out: bool = True
+    """Before the optimisation, turn each hand that is deep inside the object at the wrist
+    to the rotation that leaves the least of it inside (``turn_hands_depth_m``,
+    ``turn_hands_max_deg``): left to the collision term, the arm moves instead."""
+    turn_hands_depth_m: float = 0.02
+    """A hand is turned out on frames where a vertex of it is deeper than this inside."""
+    turn_hands_max_deg: float = 60.0
+    """Largest turn of the wrist about each of its axes."""
     sdf_spacing_m: float = 0.01
     """Grid spacing of the object's precomputed signed distance."""
     w_foot_sliding: float = 100.0

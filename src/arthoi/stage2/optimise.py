@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from arthoi.body.base import BodyModel, BodyParams
+from arthoi.config import Stage2Config
 from arthoi.perception.body_fit import (
     fill_missing,
     fit_rig,
@@ -146,6 +147,10 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
     use_contact = config.use_contact and bool(active.any())
     use_collision = config.use_collision and sdf is not None
 
+    t_turn = time.perf_counter()
+    if use_collision and config.turn_hands_out:
+        p0 = turn_hands_out(body, p0, sdf, P, config)
+    t_turn = time.perf_counter() - t_turn
     go0, tr0 = p0.global_orient.detach().float(), p0.transl.detach().float()
     q0 = p0.body_pose.detach().float()[:, rig.free_index]
     go, tr, q = (x.clone().requires_grad_(True) for x in (go0, tr0, q0))
@@ -212,7 +217,7 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
         last = {k: float(v.detach()) for k, v in L.items()}
         if it == 0:
             first = dict(last)
-    timings = {"optimise": time.perf_counter() - t0}
+    timings = {"turn_hands": t_turn, "optimise": time.perf_counter() - t0 - t_turn}
     if not all(torch.isfinite(x).all() for x in (go, tr, q)):
         from arthoi.errors import ArthoiError
 
@@ -232,6 +237,61 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
                        grasp=curl,
                        losses={**{f"initial_{k}": v for k, v in first.items()}, **last},
                        timings=timings)
+
+
+# --- hands out of the object ---------------------------------------------------------------
+
+@torch.no_grad()
+def turn_hands_out(body: BodyModel, params: BodyParams, sdf, poses: torch.Tensor,
+                   config: Stage2Config) -> BodyParams:
+    """``params`` with each hand that is deeper than ``turn_hands_depth_m`` inside the object
+    turned at the wrist to the rotation (within ``turn_hands_max_deg`` of its own) that leaves
+    the least of it inside; the other joints as they were.
+
+    The initial fit places a hand from a few keypoints and its fingers may point into the
+    object (box_0: 10 cm into the box top). Left to the whole-clip optimisation, the
+    collision term pushes each vertex along its nearest surface's normal, and the arm moves
+    (along the line of sight, where the keypoints cannot refute it) instead of the hand
+    turning. The rotation is found by a grid search (a coarse grid, then a finer one around
+    its best) on the hand's vertices at that frame's object state (poses [T, 4, 4]).
+    """
+    from scipy.spatial.transform import Rotation
+
+    pose = params.body_pose.detach().clone()
+    coarse = np.radians(np.linspace(-config.turn_hands_max_deg, config.turn_hands_max_deg, 7))
+    fine = (coarse[1] - coarse[0]) / 4 * np.arange(-2, 3)
+    grids = [np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+             for g in (coarse, fine)]
+    margin = config.collision_margin_m
+    for side in HANDS:
+        ids = torch.as_tensor(body.hand_vertex_ids(side))
+        j = body.joint_index(body.hand_joint_names(side)[0]) - 1  # the wrist's body_pose row
+        V = body.forward(BodyParams(params.global_orient, params.transl, pose, params.shape),
+                         vertex_ids=ids).vertices
+        deep = sdf(V, poses).amin(1) < -config.turn_hands_depth_m
+        for t in np.flatnonzero(deep.numpy()):
+            own = Rotation.from_rotvec(pose[t, j].numpy().astype(np.float64))
+            best, best_cost = np.zeros(3), np.inf
+            for grid in grids:
+                offsets = best + grid
+                cand = pose[t].expand(len(offsets), -1, -1).clone()
+                cand[:, j] = torch.as_tensor((own * Rotation.from_rotvec(offsets)).as_rotvec(),
+                                             dtype=pose.dtype)
+                n = len(offsets)
+                shape = params.shape if params.shape.ndim == 1 else params.shape[t].expand(n, -1)
+                Vc = body.forward(BodyParams(params.global_orient[t].expand(n, -1),
+                                             params.transl[t].expand(n, -1), cand, shape),
+                                  vertex_ids=ids).vertices
+                inside = torch.relu(margin - sdf(Vc, poses[t].expand(n, -1, -1))).sum(1)
+                # Among equally good turns the smallest (a tie-breaker: 1 cm of summed depth
+                # per radian squared).
+                cost = inside.numpy() + 0.01 * (offsets ** 2).sum(1)
+                k = int(np.argmin(cost))
+                if cost[k] < best_cost:
+                    best, best_cost = offsets[k], cost[k]
+            pose[t, j] = torch.as_tensor((own * Rotation.from_rotvec(best)).as_rotvec(),
+                                         dtype=pose.dtype)
+    return BodyParams(params.global_orient, params.transl, pose, params.shape)
 
 
 # --- the grasp ------------------------------------------------------------------------------
