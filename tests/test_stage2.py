@@ -634,5 +634,5 @@ def test_hands_deep_in_the_object_are_turned_out_at_the_wrist():
 
     turn = (Rotation.from_rotvec(motion.params.body_pose[0, wrist - 1].double().numpy()).inv()
             * Rotation.from_rotvec(p.body_pose[0, wrist - 1].double().numpy())).as_rotvec()
-    assert np.linalg.norm(turn) <= np.radians(cfg.turn_hands_max_deg) * np.sqrt(3) + 1e-6
+    assert np.abs(turn).max() <= np.radians(cfg.turn_hands_max_deg) + 1e-6
     assert np.linalg.norm(turn) > np.radians(10)

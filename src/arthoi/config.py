@@ -841,7 +841,7 @@ class Stage2Config:
     turn_hands_depth_m: float = 0.02
     """A hand is turned out on frames where a vertex of it is deeper than this inside."""
     turn_hands_max_deg: float = 60.0
-    """Largest turn of the wrist about each of its axes."""
+    """Largest turn of the wrist: each component of the turn's rotation vector (degrees)."""
     sdf_spacing_m: float = 0.01
     """Grid spacing of the object's precomputed signed distance."""
     w_foot_sliding: float = 100.0

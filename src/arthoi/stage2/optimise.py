@@ -245,8 +245,9 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
 def turn_hands_out(body: BodyModel, params: BodyParams, sdf, poses: torch.Tensor,
                    config: Stage2Config) -> BodyParams:
     """``params`` with each hand that is deeper than ``turn_hands_depth_m`` inside the object
-    turned at the wrist to the rotation (within ``turn_hands_max_deg`` of its own) that leaves
-    the least of it inside; the other joints as they were.
+    turned at the wrist to the rotation that leaves the least of it inside (composed with its
+    own, a rotation vector within ``turn_hands_max_deg`` in each component); the other joints
+    as they were.
 
     The initial fit places a hand from a few keypoints and its fingers may point into the
     object (box_0: 10 cm into the box top). Left to the whole-clip optimisation, the
@@ -262,7 +263,7 @@ def turn_hands_out(body: BodyModel, params: BodyParams, sdf, poses: torch.Tensor
     fine = (coarse[1] - coarse[0]) / 4 * np.arange(-2, 3)
     grids = [np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
              for g in (coarse, fine)]
-    margin = config.collision_margin_m
+    margin, limit = config.collision_margin_m, np.radians(config.turn_hands_max_deg)
     for side in HANDS:
         ids = torch.as_tensor(body.hand_vertex_ids(side))
         j = body.joint_index(body.hand_joint_names(side)[0]) - 1  # the wrist's body_pose row
@@ -273,7 +274,7 @@ def turn_hands_out(body: BodyModel, params: BodyParams, sdf, poses: torch.Tensor
             own = Rotation.from_rotvec(pose[t, j].numpy().astype(np.float64))
             best, best_cost = np.zeros(3), np.inf
             for grid in grids:
-                offsets = best + grid
+                offsets = np.clip(best + grid, -limit, limit)
                 cand = pose[t].expand(len(offsets), -1, -1).clone()
                 cand[:, j] = torch.as_tensor((own * Rotation.from_rotvec(offsets)).as_rotvec(),
                                              dtype=pose.dtype)
