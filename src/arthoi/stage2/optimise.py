@@ -187,9 +187,8 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
                 loss = loss + ((dmin.clamp_min(0) / config.contact_sigma_m) ** 2).sum()
             L["contact"] = config.w_contact * loss / active.sum()
         if use_collision:
-            d = sdf(V[:, sl[2]], P)
-            L["collision"] = config.w_collision * torch.relu(
-                config.collision_margin_m - d).sum(1).mean()
+            L["collision"] = config.w_collision * inside_depth(
+                sdf, V[:, sl[2]], P, config.collision_margin_m).mean()
         soles = V[:, sl[1]]
         if config.use_foot_sliding and T > 1:
             L["foot_sliding"] = config.w_foot_sliding * skate_penalty(
@@ -241,6 +240,12 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
 
 # --- hands out of the object ---------------------------------------------------------------
 
+def inside_depth(sdf, V: torch.Tensor, poses: torch.Tensor, margin: float) -> torch.Tensor:
+    """[T] L_c's sum over the vertices V [T, V, 3] (world) of max(0, margin - sdf), the
+    object at poses [T, 4, 4]: how far they are inside it, or within ``margin`` of it."""
+    return torch.relu(margin - sdf(V, poses)).sum(1)
+
+
 @torch.no_grad()
 def turn_hands_out(body: BodyModel, params: BodyParams, sdf, poses: torch.Tensor,
                    config: Stage2Config) -> BodyParams:
@@ -283,7 +288,7 @@ def turn_hands_out(body: BodyModel, params: BodyParams, sdf, poses: torch.Tensor
                 Vc = body.forward(BodyParams(params.global_orient[t].expand(n, -1),
                                              params.transl[t].expand(n, -1), cand, shape),
                                   vertex_ids=ids).vertices
-                inside = torch.relu(margin - sdf(Vc, poses[t].expand(n, -1, -1))).sum(1)
+                inside = inside_depth(sdf, Vc, poses[t].expand(n, -1, -1), margin)
                 # Among equally good turns the smallest (a tie-breaker: 1 cm of summed depth
                 # per radian squared).
                 cost = inside.numpy() + 0.01 * (offsets ** 2).sum(1)
