@@ -293,20 +293,18 @@ def test_moved_frames_hold_while_the_part_is_hidden():
     assert moved.tolist() == [False, False, False, False, True, True, True, True, True, True]
 
 
-def _rendered_door_clip(T: int = 6):
-    """Frames of the test door rendered at its true poses over a textured background, with
-    the region where the object can be; the door swings to 60 degrees."""
+def _render_clip(g, labels, cam, poses):
+    """Frames [T, H, W, 3] uint8 of the Gaussians with the labelled part at each pose over a
+    textured background, and the region [T, H, W] where the object can be."""
+    import cv2
     import torch
 
     from arthoi.stage1.motion import pose_matrices, prepare, render, xi_from_pose
 
-    g, labels, cam, x, _, _, _ = _door_tracks("revolute", T=T)
-    poses = np.stack([revolute_pose([0, 0, 1.0], [-0.25, 0, 0], a)
-                      for a in np.radians(np.linspace(0, 60, T))])
-    H = W = 96
+    T, H, W = len(poses), cam.height, cam.width
     zeros = np.zeros((T, H, W), bool)
     blank = prepare(g, labels, cam, np.zeros((T, H, W, 3), np.uint8), zeros, zeros, ~zeros,
-                    x, np.zeros((T, len(x), 2)), np.zeros((T, len(x)), bool),
+                    np.zeros((0, 3)), np.zeros((T, 0, 2)), np.zeros((T, 0), bool),
                     np.zeros((0, 2), np.int64))
     rng = np.random.default_rng(5)
     bg = rng.uniform(0.2, 0.8, (H, W, 3)).astype(np.float32)
@@ -318,10 +316,19 @@ def _rendered_door_clip(T: int = 6):
         img = rgb.numpy() + (1 - alpha.numpy()[..., None]) * bg
         frames.append(np.clip(np.round(img * 255), 0, 255).astype(np.uint8))
         covered.append(alpha.numpy() > 0.01)
-    import cv2
     region = np.stack([cv2.dilate(c.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
                        for c in covered])
-    return g, labels, cam, x, poses, np.stack(frames), region
+    return np.stack(frames), region
+
+
+def _rendered_door_clip(T: int = 6):
+    """Frames of the test door rendered at its true poses over a textured background, with
+    the region where the object can be; the door swings to 60 degrees."""
+    g, labels, cam, x, _, _, _ = _door_tracks("revolute", T=T)
+    poses = np.stack([revolute_pose([0, 0, 1.0], [-0.25, 0, 0], a)
+                      for a in np.radians(np.linspace(0, 60, T))])
+    frames, region = _render_clip(g, labels, cam, poses)
+    return g, labels, cam, x, poses, frames, region
 
 
 def test_render_loss_finds_the_part_where_the_video_shows_it():
@@ -741,3 +748,104 @@ def test_batched_track_and_binding_losses_match_the_per_frame_ones():
         assert all(torch.isfinite(a).all() and torch.allclose(a, b, rtol=1e-4, atol=1e-6)
                    for a, b in zip(ga, gb))
     assert float(track_losses(data, R, tr)[3].detach()) == 0.0
+
+
+def test_local_ncc_matches_a_direct_computation_and_ignores_gain_and_bias():
+    import torch
+
+    from arthoi.stage1.appearance import local_ncc
+
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0, 1, (2, 9, 11, 3)).astype(np.float32)
+    b = rng.uniform(0, 1, (9, 11, 3)).astype(np.float32)
+    ncc, std = local_ncc(torch.from_numpy(a), torch.from_numpy(b), 5)
+    for k, i, j in [(0, 0, 0), (1, 4, 5), (0, 8, 10), (1, 2, 9)]:
+        win = np.s_[max(i - 2, 0):i + 3, max(j - 2, 0):j + 3]
+        vals = []
+        for ch in range(3):
+            x, y = a[k][win][..., ch].ravel(), b[win][..., ch].ravel()
+            x, y = x - x.mean(), y - y.mean()
+            vals.append((x * y).mean() / np.sqrt((x * x).mean() * (y * y).mean() + 1e-6))
+        assert abs(float(ncc[k, i, j]) - np.mean(vals)) < 1e-4
+        assert abs(float(std[k, i, j]) - np.mean([b[win][..., ch].std() for ch in range(3)])) \
+            < 1e-4
+    same, _ = local_ncc(torch.from_numpy(0.5 * b[None] + 0.2), torch.from_numpy(b), 5)
+    assert float(same.min()) > 0.99
+    # Undefined pixels (0 weight) hold anything and do not count.
+    weight = np.ones((1, 9, 11), np.float32)
+    weight[0, :, 6:] = 0
+    junk = 0.5 * b + 0.2
+    junk[:, 6:] = rng.uniform(0, 1, (9, 5, 3))
+    masked, _ = local_ncc(torch.from_numpy(junk[None]), torch.from_numpy(b), 5,
+                          torch.from_numpy(weight))
+    assert float(masked[0, :, :6].min()) > 0.99
+
+
+def _opaque_door_clip(T: int = 6):
+    """The door clip of :func:`_rendered_door_clip` with an opaque door: 60 x 84 Gaussians
+    of 7 mm on a grid with a smooth two-tone pattern (the sparse test door lets the
+    background through, which no appearance comparison can use)."""
+    import dataclasses
+
+    g, labels, cam, x, poses, frames, region = _rendered_door_clip(T=T)
+    u, v = np.meshgrid(np.linspace(-0.25, 0.25, 60), np.linspace(0.25, 0.95, 84))
+    door = np.stack([u.ravel(), np.zeros(u.size), v.ravel()], 1).astype(np.float32)
+    col = 0.5 + 0.35 * np.stack([np.sin(25 * u.ravel()), np.cos(19 * v.ravel()),
+                                 np.sin(13 * (u + v).ravel())], 1)
+    body = ~labels
+    n = len(door)
+    means = np.concatenate([door, g.means[body]])
+    g = dataclasses.replace(
+        g, means=means, quats=np.concatenate([np.tile([1.0, 0, 0, 0], (n, 1)), g.quats[body]]
+                                             ).astype(np.float32),
+        log_scales=np.concatenate([np.full((n, 3), np.log(0.007)), g.log_scales[body]]
+                                  ).astype(np.float32),
+        opacity_logits=np.concatenate([np.full(n, 3.0), g.opacity_logits[body]]
+                                      ).astype(np.float32),
+        sh_dc=np.concatenate([(col - 0.5) / 0.28209479177387814, g.sh_dc[body]]
+                             ).astype(np.float32))
+    labels = np.arange(len(means)) < n
+    return (g, labels, cam, poses) + _render_clip(g, labels, cam, poses)
+
+
+def test_appearance_check_replaces_a_wrong_joint_with_the_hinge_the_frames_show():
+    """The door's frames and no track: a slide fitted where the door swings is replaced by
+    the hinge on the door's left edge, with states within a few degrees of the swing; the
+    true hinge, fitted, stays. The check's composite of the static and moving layers equals
+    the whole object's rendering where they do not interleave."""
+    import torch
+
+    from arthoi.stage1.appearance import (appearance_data, check_joint, _render_layer,
+                                          static_layer)
+    from arthoi.stage1.joint import with_states
+    from arthoi.stage1.motion import render
+
+    g, labels, cam, poses, frames, region = _opaque_door_clip(T=6)
+    T = len(poses)
+    truth = np.radians(np.linspace(0, 60, T))
+    moved = np.arange(T) > 0
+    none = np.zeros(region.shape, bool)
+    views = [appearance_data(g, labels, cam, frames, none, region[0], moved, Stage1Config(),
+                             scale) for scale in (0.5, 1.0)]
+    fine = views[1]
+    lay = static_layer(fine)
+    P = torch.as_tensor(poses[-1:], dtype=torch.float32)
+    mrgb, ma, mz = _render_layer(fine, fine.moving, P)
+    whole = render(fine, P[0, :3, :3], P[0, :3, 3])
+    front = (mz[0] < lay.z)[..., None]
+    comp = torch.where(front, mrgb[0] + (1 - ma[0][..., None]) * lay.rgb,
+                       lay.rgb + (1 - lay.alpha[..., None]) * mrgb[0])
+    assert float((comp - whole[0]).abs().max()) < 0.05
+
+    slide = with_states(Joint("prismatic", np.array([0, 1.0, 0]), np.zeros(3), truth * 0.3,
+                              poses), truth * 0.3)
+    alt, ev = check_joint(*views, slide, moved, g.means, g.means[labels])
+    assert ev["replaced"] and alt.type == "revolute"
+    assert abs(abs(alt.axis[2]) - 1) < 1e-6
+    assert np.linalg.norm(alt.pivot[:2] - [-0.25, 0.0]) < 0.02
+    signed = alt.states * np.sign(alt.axis[2])
+    assert np.degrees(np.abs(signed - truth)).max() < 3.0
+    hinge = with_states(Joint("revolute", np.array([0, 0, 1.0]), np.array([-0.25, 0, 0]), truth,
+                              poses), truth)
+    kept, ev = check_joint(*views, hinge, moved, g.means, g.means[labels])
+    assert kept is None and not ev["replaced"]

@@ -672,6 +672,44 @@ class Stage1Config:
     """...spanning this much either side of the refined state (hinges)..."""
     state_search_m: float = 0.03
     """...or this (slides, metres)."""
+    appearance_check: bool = True
+    """After the state search, compare the fitted joint with the hinges along the moving
+    part's box edges and the slides along its box axes by how well each, at its best state,
+    renders the moved frames (shading-invariant local NCC; ``stage1.appearance``)."""
+    appearance_frames: int = 6
+    """Moved frames the check renders (evenly spread)."""
+    appearance_steps: int = 25
+    """States per candidate on the coarse grid of each checked frame..."""
+    appearance_range_deg: float = 120.0
+    """...spanning this much either side of the rest state (hinges)..."""
+    appearance_range_m: float = 0.5
+    """...or this (slides, metres)."""
+    appearance_max_side: int = 128
+    """Longest side (px) of the crop the check decides on; every candidate's whole range is
+    searched first on a crop of half that side."""
+    appearance_finalists: int = 3
+    """Candidates searched again on the finer crop."""
+    appearance_coarse_blur: int = 3
+    """Side (px) of the box blur on the coarse crop's images before they are compared: a
+    fine texture's match is only a few degrees wide, narrower than the coarse grid."""
+    appearance_smooth: float = 0.005
+    """A replacing joint's states on every frame are chosen together, neighbours a coarse
+    grid spacing apart costing this much (appearance loss units; its differences between
+    states are ~0.01-0.1 where the part is seen)."""
+    appearance_reach: float = 0.5
+    """On the moved frames the check compares the object's silhouette grown by this
+    fraction of its image size (where a swung door or a pulled drawer can be)."""
+    ncc_window: int = 7
+    """Side (px, on that crop) of the NCC's windows."""
+    appearance_min_std: float = 0.01
+    """Pixels whose frame neighbourhood varies less (RGB in [0, 1]) carry no NCC."""
+    appearance_margin: float = 0.5
+    """A candidate replaces the fitted joint when it explains this fraction more of the
+    frames' change from the rest state (its loss below the rest state's)..."""
+    appearance_same_axis_deg: float = 10.0
+    """...and it is not the same joint: its axis more than this from the fitted one's..."""
+    appearance_same_pivot_m: float = 0.05
+    """...or (hinges) its axis line farther than this from the fitted one's."""
 
     def validate(self) -> None:
         if self.num_threads < 0:

@@ -179,6 +179,26 @@ def binding_pairs(means: np.ndarray, labels: np.ndarray, camera: Camera, depth0:
     return pairs
 
 
+def piece_ids(means: np.ndarray, mesh, samples: int = 3000) -> np.ndarray | None:
+    """[N] int: the connected piece of ``mesh`` whose surface is nearest each Gaussian centre
+    of ``means`` [N, 3] (world, initial state); None when the mesh is missing or in one
+    piece."""
+    from scipy.spatial import cKDTree
+
+    if mesh is None:
+        return None
+    pieces = mesh.split(only_watertight=False)
+    if len(pieces) < 2:
+        return None
+    pts, owner = [], []
+    for k, piece in enumerate(pieces):
+        n = int(np.clip(samples * piece.area / mesh.area, 64, samples))
+        pts.append(np.concatenate([piece.sample(n, seed=k), piece.vertices]))
+        owner.append(np.full(len(pts[-1]), k))
+    _, nn = cKDTree(np.concatenate(pts)).query(means, k=1)
+    return np.concatenate(owner)[nn]
+
+
 def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
                         min_share: float = 0.6, samples: int = 3000,
                         min_observed: float = 0.25) -> np.ndarray:
@@ -195,23 +215,11 @@ def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
     Args:
         means: [N, 3] Gaussian centres (world, initial state). mesh: a trimesh.Trimesh or None.
     """
-    from scipy.spatial import cKDTree
-
     labels = votes.labels.copy()
-    if mesh is None:
+    comp = piece_ids(means, mesh, samples)
+    if comp is None:
         return labels
-    pieces = mesh.split(only_watertight=False)
-    if len(pieces) < 2:
-        return labels
-    pts, owner = [], []
-    for k, piece in enumerate(pieces):
-        n = int(np.clip(samples * piece.area / mesh.area, 64, samples))
-        p = np.concatenate([piece.sample(n, seed=k), piece.vertices])
-        pts.append(p)
-        owner.append(np.full(len(p), k))
-    _, nn = cKDTree(np.concatenate(pts)).query(means, k=1)
-    comp = np.concatenate(owner)[nn]
-    for k in range(len(pieces)):
+    for k in range(int(comp.max()) + 1):
         sel = comp == k
         part, static = votes.part[sel].sum(), votes.static[sel].sum()
         tot = part + static

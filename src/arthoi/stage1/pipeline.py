@@ -10,7 +10,11 @@ and the :class:`~arthoi.perception.observe.Observations`; it never reads ``gt/``
 4. per-Gaussian labels voted from the masks over frame 0 and the moved frames (visibility-
    aware), made consistent over the mesh's rigid pieces;
 5. the quasi-static binding pairs; the per-frame motion with every loss;
-6. the joint chosen from the per-frame motion, then re-optimised in its own parameters.
+6. the joint chosen from the per-frame motion, then re-optimised in its own parameters;
+7. each frame's state searched along the joint;
+8. the joint checked against the frames' appearance (``stage1.appearance``): a hinge on an
+   edge of the part's box or a slide along one of its axes that explains the video clearly
+   better replaces it.
 """
 
 from __future__ import annotations
@@ -199,6 +203,24 @@ def _load_mesh(scene: Scene):
     return trimesh.load(scene.object_mesh, force="mesh")
 
 
+def _check_appearance(g, labels, mesh, scene: Scene, obs, moved, joint, data, c):
+    """Step 9 (``stage1.appearance``): the joint the frames' appearance prefers among the
+    fitted one and the part's box-edge hinges and box-axis slides; a replacement gets its
+    states searched again with every loss. Returns (joint, evidence)."""
+    from arthoi.stage1.appearance import appearance_data, check_joint, part_box_points
+    from arthoi.stage1.labels import piece_ids
+
+    views = [appearance_data(g, labels, scene.camera, obs.frames, obs.human_masks,
+                             obs.object_mask, moved, c, scale) for scale in (0.5, 1.0)]
+    box = part_box_points(g.means, labels, piece_ids(g.means, mesh))
+    alt, evidence = check_joint(*views, joint, moved, g.means, box)
+    if alt is None:
+        return joint, evidence
+    alt.extra["replaced"] = {"type": joint.type, "axis": joint.axis.tolist(),
+                             "pivot": joint.pivot.tolist(), "states": joint.states.tolist()}
+    return search_states(data, alt, moved), evidence
+
+
 def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage1Result:
     """Run Stage I on a scene's observations (see the module docstring).
 
@@ -354,6 +376,10 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     if coupling is None:  # the single-stage baseline keeps its coupled states
         joint = search_states(data, joint, moved)
         lap("state_search")
+        if c.appearance_check and joint.type != "free" and moved.any():
+            joint, evidence["appearance"] = _check_appearance(
+                g, labels, mesh, scene, obs, moved, joint, data, c)
+            lap("appearance_check")
     stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),
              "unexplained_tracks": n_outliers, "tracks_on_part": on_part,
              "later_tracks": n_later,

@@ -1,0 +1,379 @@
+"""Stage I, step 9: the fitted joint checked against the video's appearance.
+
+The tracks choose the joint (:func:`arthoi.stage1.joint.select_joint`). Where few of them
+are on the part, or the person drags them, that choice can be wrong while the frames show
+plainly where the part is. Here each candidate joint — the fitted one, and the hinges along
+the moving part's box edges and the slides along its box axes in the object's own frame
+(z up, the footprint's sides) — is given, on a few moved frames, the joint state whose
+rendering matches the frame best, and the candidate that explains the frames best is kept
+when it beats the fitted joint clearly.
+
+The match is shading-invariant: the local normalised cross-correlation (NCC, ``ncc_window``
+px windows) between the frame and the object composited over the background, off the
+person. The Gaussians carry the shading of the initial state; a door that turns to the light
+changes brightness, which an L1 colour loss reads as motion (on the generated fridges and
+cabinets its minimum along the true hinge lies up to 12 deg from the truth; the NCC's
+within 2-4 deg, docs/bench_stage1.md session 21).
+
+For speed the static part is rendered once; each candidate pose renders the moving part
+alone and the two layers are composited per pixel by their expected depth (exact where the
+layers do not interleave within a pixel, as a door before its carcass).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from arthoi.config import Stage1Config
+from arthoi.stage1.joint import Joint, _joint_poses, with_states
+from arthoi.stage1.motion import MotionData
+
+
+@dataclass
+class Layers:
+    """The static part's rendering on the crop of :class:`MotionData` (gain/bias applied):
+    rgb [h, w, 3] premultiplied, alpha [h, w], expected depth z [h, w] (inf where empty);
+    and the side (px) of the box blur both images get before they are compared (1: none)."""
+
+    rgb: torch.Tensor
+    alpha: torch.Tensor
+    z: torch.Tensor
+    blur: int = 1
+
+
+def _render_layer(data: MotionData, part: dict, P: torch.Tensor | None = None):
+    """The Gaussians ``part`` rendered on the crop with the part moved by each pose of ``P``
+    [K, 4, 4] (world frame; None: at rest), as K cameras moved by the inverse motion in one
+    batched call (a rigid motion of the Gaussians and of the camera render alike).
+    Returns rgb [K, h, w, 3] premultiplied (gain/bias applied), alpha [K, h, w], expected
+    depth [K, h, w] (inf where empty); no K dimension when P is None."""
+    from arthoi.render import rasterize_gaussians
+
+    h, w = data.crop[3], data.crop[2]
+    T_cw = data.T_cw[None] if P is None else data.T_cw @ P
+    K = len(T_cw)
+    if len(part["means"]) == 0:
+        out = (torch.zeros(K, h, w, 3), torch.zeros(K, h, w),
+               torch.full((K, h, w), float("inf")))
+    else:
+        r = rasterize_gaussians(part["means"], part["quats"], part["scales"],
+                                part["opacities"], part["colors"],
+                                data.K.expand(K, 3, 3), T_cw, w, h)
+        rgb = r.rgb * data.gain + data.bias * r.alpha[..., None]
+        z = torch.where(r.alpha > 1e-3, r.depth / r.alpha.clamp_min(1e-3),
+                        torch.full_like(r.alpha, float("inf")))
+        out = (rgb, r.alpha, z)
+    return tuple(x[0] for x in out) if P is None else out
+
+
+def static_layer(data: MotionData, blur: int = 1) -> Layers:
+    with torch.no_grad():
+        return Layers(*_render_layer(data, data.static), blur=blur)
+
+
+def _box(v: torch.Tensor, size: int) -> torch.Tensor:
+    """Box mean of [B, C, h, w] over size x size windows, separably (each axis's own count,
+    as a 2-D box without padding)."""
+    v = F.avg_pool2d(v, (size, 1), 1, (size // 2, 0), count_include_pad=False)
+    return F.avg_pool2d(v, (1, size), 1, (0, size // 2), count_include_pad=False)
+
+
+def local_ncc(a: torch.Tensor, b: torch.Tensor, window: int,
+              weight: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel NCC of images a [K, h, w, 3] and b [h, w, 3] over window x window
+    neighbourhoods, averaged over the channels, and b's local standard deviation (mean over
+    channels), both [K, h, w]. With ``weight`` [K, h, w] (1: defined, 0: not) the window
+    statistics use the defined pixels only, so an undefined one (an unknown background, the
+    person) does not read as a mismatch."""
+    x, y = a.permute(0, 3, 1, 2), b.permute(2, 0, 1)[None]
+    w = torch.ones_like(x[:, :1]) if weight is None else weight[:, None].to(x.dtype)
+    n = _box(w, window).clamp_min(1e-6)
+
+    def mean(v):
+        return _box(w * v, window) / n
+
+    mx, my = mean(x), mean(y)
+    vx = (mean(x * x) - mx * mx).clamp_min(0.0)
+    vy = (mean(y * y) - my * my).clamp_min(0.0)
+    ncc = (mean(x * y) - mx * my) / (vx * vy + 1e-6).sqrt()
+    return ncc.mean(1), vy.sqrt().mean(1)
+
+
+@torch.no_grad()
+def appearance_losses(data: MotionData, layers: Layers, t: int, P: torch.Tensor) -> np.ndarray:
+    """1 - mean local NCC between frame t and the object with its moving part at each pose of
+    ``P`` [K, 4, 4] (world), composited over the static layer and the background, over the
+    crop's pixels off the person where the frame has texture (local std >
+    ``appearance_min_std``) and either the object is rendered or the background is known.
+    Returns [K]."""
+    c = data.config
+    mrgb, ma, mz = _render_layer(data, data.moving, P)
+    front = mz < layers.z
+    f3 = front[..., None]
+    f_rgb, f_a = torch.where(f3, mrgb, layers.rgb), torch.where(front, ma, layers.alpha)
+    b_rgb, b_a = torch.where(f3, layers.rgb, mrgb), torch.where(front, layers.alpha, ma)
+    known = data.background_known & data.off_person[t]
+    bg = torch.where(known[..., None], data.background, torch.zeros_like(data.background))
+    comp = f_rgb + (1 - f_a)[..., None] * (b_rgb + (1 - b_a)[..., None] * bg)
+    cover = 1 - (1 - f_a) * (1 - b_a)
+    defined = (data.valid[t][None] & ((cover > 0.5) | known)).to(comp.dtype)
+    frame = data.frames[t]
+    if layers.blur > 1:  # a wider basin for a coarse grid of states
+        def blur(v, w):
+            return _box(w * v, layers.blur) / _box(w, layers.blur).clamp_min(1e-6)
+
+        comp = blur(comp.permute(0, 3, 1, 2), defined[:, None]).permute(0, 2, 3, 1)
+        frame = blur(frame.permute(2, 0, 1)[None], data.valid[t][None, None].to(frame.dtype)
+                     )[0].permute(1, 2, 0)
+    ncc, std = local_ncc(comp, frame, c.ncc_window, defined)
+    use = (defined > 0) & (std > c.appearance_min_std)
+    n = use.sum((1, 2))
+    loss = 1.0 - (ncc * use).sum((1, 2)) / n.clamp_min(1)
+    return torch.where(n > 0, loss, torch.zeros_like(loss)).double().numpy()
+
+
+def appearance_data(g, labels: np.ndarray, camera, frames: np.ndarray,
+                    human_masks: np.ndarray, object_mask: np.ndarray, moved: np.ndarray,
+                    config: Stage1Config, scale: float = 1.0) -> MotionData:
+    """The :class:`MotionData` the check renders with (no tracks, no part masks), on a crop
+    of at most ``scale`` x ``appearance_max_side`` px around the object grown by ``appearance_reach``
+    of its image size on the moved frames (where a candidate may put the part). Its
+    background is the frames before anything moved (``moved`` [T] False), off the object
+    and the person: a wrong candidate is then also charged where the video shows background
+    and it shows the part. frames [T, H, W, 3] uint8; masks [T, H, W] / [H, W] bool."""
+    import copy
+
+    import cv2
+
+    from arthoi.stage1.motion import prepare
+
+    c = copy.deepcopy(config)
+    c.render_max_side = max(int(round(c.appearance_max_side * scale)), 8)
+    T, H, W = frames.shape[:3]
+    ys, xs = np.nonzero(object_mask)
+    reach = int(round(c.appearance_reach * max(np.ptp(xs), np.ptp(ys)) if len(xs) else 0))
+    grown = cv2.dilate(object_mask.astype(np.uint8),
+                       cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                                 (2 * reach + 1, 2 * reach + 1))) > 0
+    moved = np.asarray(moved, bool)
+    regions = np.where(moved[:, None, None], grown[None], object_mask[None])
+    zeros = np.zeros((T, H, W), bool)
+    return prepare(g, labels, camera, frames, zeros, human_masks, regions, np.zeros((0, 3)),
+                   np.zeros((T, 0, 2)), np.zeros((T, 0), bool), np.zeros((0, 2), np.int64), c,
+                   mask_frames=np.zeros(T, bool))
+
+
+def _object_axes(all_means: np.ndarray) -> np.ndarray:
+    """[3, 3] columns: the object's footprint sides (min-area rectangle of its points seen
+    from above) and the vertical (world z up)."""
+    import cv2
+
+    xy = np.ascontiguousarray(all_means[:, :2], np.float32)
+    (_, _), (_, _), ang = cv2.minAreaRect(xy)
+    a = np.deg2rad(ang)
+    e1 = np.array([np.cos(a), np.sin(a), 0.0])
+    e2 = np.array([-np.sin(a), np.cos(a), 0.0])
+    return np.stack([e1, e2, np.array([0.0, 0.0, 1.0])], 1)
+
+
+def candidate_joints(all_means: np.ndarray, box_means: np.ndarray, T: int) -> list[Joint]:
+    """Hinges along the 12 edges of the box of ``box_means`` [M, 3] in the object's frame
+    and slides along the box's 3 axes, each with zero states over T frames (world frame)."""
+    E = _object_axes(all_means)
+    local = box_means @ E  # coordinates along the object's axes
+    lo, hi = local.min(0), local.max(0)
+    mid = (lo + hi) / 2
+    out = []
+    zero = np.zeros(T)
+    eye = np.repeat(np.eye(4)[None], T, 0)
+    for k in range(3):
+        others = [i for i in range(3) if i != k]
+        for a in (lo[others[0]], hi[others[0]]):
+            for b in (lo[others[1]], hi[others[1]]):
+                q = mid.copy()
+                q[others[0]], q[others[1]] = a, b
+                out.append(Joint("revolute", E[:, k].copy(), E @ q, zero.copy(), eye.copy()))
+    for k in range(3):
+        out.append(Joint("prismatic", E[:, k].copy(), E @ mid, zero.copy(), eye.copy()))
+    return out
+
+
+def part_box_points(means: np.ndarray, labels: np.ndarray,
+                    pieces: np.ndarray | None) -> np.ndarray:
+    """The points whose box gives the candidates' edges: the largest mesh piece (``pieces``
+    [N] ids, or None) of which most Gaussians are labelled moving — a door slab, a lid —
+    so that Gaussians mislabelled elsewhere do not stretch the box; else the labelled
+    part. means [N, 3], labels [N] bool."""
+    if pieces is not None:
+        best, size = None, 0
+        for k in np.unique(pieces[labels]):
+            sel = pieces == k
+            if labels[sel].mean() >= 0.5 and sel.sum() > size:
+                best, size = sel, int(sel.sum())
+        if best is not None:
+            return means[best]
+    return means[labels]
+
+
+def _matrices(joint: Joint, s: np.ndarray) -> torch.Tensor:
+    """[K, 4, 4] float32 poses of ``joint`` at the states s [K] (world)."""
+    f = lambda a: torch.as_tensor(np.asarray(a, np.float64), dtype=torch.float32)  # noqa: E731
+    R, t = _joint_poses(joint.type, f(joint.axis), f(joint.pivot), f(np.atleast_1d(s)))
+    P = torch.eye(4).repeat(len(R), 1, 1)
+    P[:, :3, :3], P[:, :3, 3] = R, t
+    return P
+
+
+def frame_costs(data: MotionData, layers: Layers, joint: Joint, t: int,
+                states: np.ndarray) -> np.ndarray:
+    """The appearance loss at frame t for each joint state of ``states`` [K]. Returns [K]."""
+    return appearance_losses(data, layers, t, _matrices(joint, states))
+
+
+def best_states(data: MotionData, layers: Layers, joint: Joint, frames: np.ndarray,
+                centres: np.ndarray, half: float, steps: int, rounds: int = 0
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Each frame's state along ``joint`` that the appearance prefers: ``steps`` states
+    spanning ``half`` either side of the frame's entry of ``centres`` [len(frames)], then
+    ``rounds`` rounds of the choice's two neighbours at a third of the spacing. Returns
+    (states, costs), each [len(frames)]."""
+    step = 2 * half / (steps - 1)
+    states, costs = np.zeros(len(frames)), np.zeros(len(frames))
+    for i, t in enumerate(frames):
+        cand = centres[i] + np.linspace(-half, half, steps)
+        cost = frame_costs(data, layers, joint, int(t), cand)
+        k = int(cost.argmin())
+        s, best, h = cand[k], cost[k], step
+        for _ in range(rounds):
+            h /= 3
+            fine = np.array([s - h, s + h])
+            fc = frame_costs(data, layers, joint, int(t), fine)
+            if fc.min() < best:
+                s, best = fine[fc.argmin()], fc.min()
+        states[i], costs[i] = s, best
+    return states, costs
+
+
+def _differs(a: Joint, b: Joint, c: Stage1Config) -> bool:
+    if a.type != b.type:
+        return True
+    ang = np.degrees(np.arccos(np.clip(abs(float(a.axis @ b.axis)), 0.0, 1.0)))
+    if ang > c.appearance_same_axis_deg:
+        return True
+    if a.type == "prismatic":
+        return False
+    d = a.pivot - b.pivot
+    d = d - (d @ a.axis) * a.axis  # distance between the (near-parallel) lines
+    return float(np.linalg.norm(d)) > c.appearance_same_pivot_m
+
+
+def check_joint(coarse: MotionData, fine: MotionData, joint: Joint, moved: np.ndarray,
+                all_means: np.ndarray, box_means: np.ndarray) -> tuple[Joint | None, dict]:
+    """Compare the fitted ``joint`` (revolute or prismatic) with the box-edge candidates
+    (:func:`candidate_joints` of ``box_means``) on ``appearance_frames`` of the ``moved``
+    [T] frames (world frame throughout).
+
+    Each is scored by the change it explains: the mean, over the checked frames, of how much
+    its best state lowers the appearance loss below that of the part at rest (every
+    candidate shares the rest state; the static body and the background, the same for all,
+    drop out). Every candidate's states are searched over its whole range on the ``coarse``
+    crop; the ``appearance_finalists`` best unlike the fitted joint, and the fitted joint
+    (also at its own states), are searched again around those states on the ``fine`` one,
+    which decides. Returns (the candidate to use instead — its states on every frame
+    interpolated from the checked ones — or None, evidence). A candidate replaces the joint
+    only when it explains ``1 + appearance_margin`` times as much and it is not the same
+    joint (axis within ``appearance_same_axis_deg``, pivot line within
+    ``appearance_same_pivot_m``)."""
+    c = fine.config
+    T = fine.num_frames
+    ids = np.nonzero(moved)[0]
+    ids = ids[ids > 0]
+    if len(ids) == 0:
+        return None, {}
+    frames = np.unique(ids[np.linspace(0, len(ids) - 1, min(c.appearance_frames, len(ids)))
+                           .round().astype(int)])
+    layers = {id(coarse): static_layer(coarse, c.appearance_coarse_blur),
+              id(fine): static_layer(fine, 3)}
+    eye = torch.eye(4)[None]
+    rest = {id(d): np.array([appearance_losses(d, layers[id(d)], int(t), eye)[0]
+                             for t in frames]) for d in (coarse, fine)}
+
+    def search(d, j, centres, half, steps, rounds=0):
+        s, cost = best_states(d, layers[id(d)], j, frames, centres, half, steps, rounds)
+        return s, float((rest[id(d)] - cost).mean())
+
+    def span(j):
+        return np.deg2rad(c.appearance_range_deg) if j.type == "revolute" \
+            else c.appearance_range_m
+
+    zeros = np.zeros(len(frames))
+    first = []
+    for cand in candidate_joints(all_means, box_means, T):
+        if _differs(cand, joint, c):
+            s, gain = search(coarse, cand, zeros, span(cand), c.appearance_steps)
+            first.append((gain, cand, s))
+    first.sort(key=lambda x: -x[0])
+    spacing = lambda j: 2 * span(j) / (c.appearance_steps - 1)  # noqa: E731
+    own = frame_costs_at(fine, layers[id(fine)], joint, frames)
+    s_fit, g_fit = search(fine, joint, joint.states[frames], spacing(joint), 5, 2)
+    g_fit = max(g_fit, float((rest[id(fine)] - own).mean()))
+    final = []
+    for g0, cand, s0 in first[:c.appearance_finalists]:
+        s, gain = search(fine, cand, s0, spacing(cand), 5, 2)
+        final.append((gain, cand, s, g0))
+    final.sort(key=lambda x: -x[0])
+    evidence = {"rest_appearance_loss": float(rest[id(fine)].mean()), "fitted_explained": g_fit,
+                "frames": frames.tolist(), "replaced": False,
+                "candidates": [{"type": j.type, "axis": j.axis.tolist(),
+                                "pivot": j.pivot.tolist(), "explained": g, "coarse": g0}
+                               for g, j, _, g0 in final]}
+    if final and final[0][0] > 0 and final[0][0] >= (1 + c.appearance_margin) * g_fit:
+        evidence.update(replaced=True, chosen_explained=final[0][0])
+        win = final[0][1]
+        states = chain_states(coarse, fine, layers[id(coarse)], layers[id(fine)], win, moved,
+                              span(win), c)
+        return with_states(win, states), evidence
+    return None, evidence
+
+
+def chain_states(coarse: MotionData, fine: MotionData, coarse_layers: Layers,
+                 fine_layers: Layers, joint: Joint, moved: np.ndarray, half: float,
+                 c: Stage1Config) -> np.ndarray:
+    """The states [T] of ``joint`` on every frame: 0 before the part moved (``moved`` [T]
+    False); on the moved frames the appearance costs of ``appearance_steps`` states over
+    ``half`` either side of rest (``coarse`` crop), all frames chosen together with a
+    smoothness term of ``appearance_smooth`` per coarse spacing squared between neighbours
+    (a frame whose part is hidden takes its neighbours' course), then each refined on the
+    ``fine`` crop within a coarse spacing."""
+    from arthoi.stage1.joint import _chain_minimum
+
+    T = coarse.num_frames
+    grid = np.linspace(-half, half, c.appearance_steps)
+    spacing = grid[1] - grid[0]
+    moved = np.asarray(moved, bool).copy()
+    moved[0] = False
+    unary = np.where(np.isclose(grid, 0.0)[None], 0.0, 1e3).repeat(T, 0)
+    ids = np.nonzero(moved)[0]
+    for t in ids:
+        unary[t] = frame_costs(coarse, coarse_layers, joint, int(t), grid)
+    states = grid[_chain_minimum(np.repeat(grid[None], T, 0), unary,
+                                 c.appearance_smooth / spacing ** 2)]
+    if len(ids):
+        states[ids] = best_states(fine, fine_layers, joint, ids, states[ids], spacing, 5, 2)[0]
+    return states
+
+
+def frame_costs_at(data: MotionData, layers: Layers, joint: Joint,
+                   frames: np.ndarray) -> np.ndarray:
+    """The appearance loss of ``joint`` at its own state on each of ``frames``."""
+    P = _matrices(joint, joint.states[frames])
+    return np.array([appearance_losses(data, layers, int(t), P[i:i + 1])[0]
+                     for i, t in enumerate(frames)])
+
+
+__all__ = ["Layers", "appearance_losses", "best_states", "candidate_joints", "check_joint",
+           "local_ncc", "static_layer"]
