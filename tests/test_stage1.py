@@ -849,3 +849,36 @@ def test_appearance_check_replaces_a_wrong_joint_with_the_hinge_the_frames_show(
                               poses), truth)
     kept, ev = check_joint(*views, hinge, moved, g.means, g.means[labels])
     assert kept is None and not ev["replaced"]
+
+
+def test_candidate_joints_lie_on_the_part_box_edges_in_the_object_frame():
+    """A body turned 30 degrees about z: the candidates' axes are its footprint's sides and
+    the vertical, the hinges on the 12 edges of the part's box; the box is that of the
+    largest piece mostly labelled moving, not stretched by a mislabelled piece."""
+    from arthoi.stage1.appearance import candidate_joints, part_box_points
+
+    rng = np.random.default_rng(0)
+    a = np.radians(30)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    body = rng.uniform([-0.4, -0.3, 0], [0.4, 0.3, 1.0], (2000, 3)) @ Rz.T
+    door = rng.uniform([-0.3, 0.3, 0.1], [0.3, 0.32, 0.9], (500, 3)) @ Rz.T
+    stray = rng.uniform([0.35, -0.3, 0.0], [0.4, 0.3, 1.0], (50, 3)) @ Rz.T
+    means = np.concatenate([body, door, stray])
+    labels = np.r_[np.zeros(2000, bool), np.ones(550, bool)]
+    pieces = np.r_[np.zeros(2000, int), np.ones(500, int), np.full(50, 2)]
+    box = part_box_points(means, labels, pieces)
+    assert len(box) == 500
+    assert len(part_box_points(means, labels, None)) == 550
+    cands = candidate_joints(means, box, T=4)
+    assert [j.type for j in cands].count("revolute") == 12 and len(cands) == 15
+    sides = np.stack([Rz[:, 0], Rz[:, 1], [0, 0, 1.0]])
+    local = door @ Rz  # the door in the body's own frame
+    lo, hi = local.min(0), local.max(0)
+    for j in cands:
+        assert np.isclose(np.abs(sides @ j.axis).max(), 1.0, atol=1e-4)
+        assert np.all(j.states == 0) and j.poses.shape == (4, 4, 4)
+    # The hinge along the vertical at the door's (x min, y max) edge is among them.
+    want = Rz @ np.array([lo[0], hi[1], 0.0])
+    d = [np.linalg.norm((j.pivot - want)[:2]) for j in cands
+         if j.type == "revolute" and abs(j.axis[2]) > 0.99]
+    assert min(d) < 0.01

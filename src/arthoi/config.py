@@ -679,7 +679,8 @@ class Stage1Config:
     appearance_frames: int = 6
     """Moved frames the check renders (evenly spread)."""
     appearance_steps: int = 25
-    """States per candidate on the coarse grid of each checked frame..."""
+    """States per candidate on the coarse grid of each checked frame (odd: the rest state is
+    one of them)..."""
     appearance_range_deg: float = 120.0
     """...spanning this much either side of the rest state (hinges)..."""
     appearance_range_m: float = 0.5
@@ -689,9 +690,9 @@ class Stage1Config:
     searched first on a crop of half that side."""
     appearance_finalists: int = 3
     """Candidates searched again on the finer crop."""
-    appearance_coarse_blur: int = 3
-    """Side (px) of the box blur on the coarse crop's images before they are compared: a
-    fine texture's match is only a few degrees wide, narrower than the coarse grid."""
+    appearance_blur: int = 3
+    """Side (px) of the box blur on both crops' images before they are compared: a fine
+    texture matches only within a few degrees, narrower than the grids' spacing."""
     appearance_smooth: float = 0.005
     """A replacing joint's states on every frame are chosen together, neighbours a coarse
     grid spacing apart costing this much (appearance loss units; its differences between
@@ -706,6 +707,13 @@ class Stage1Config:
     appearance_margin: float = 0.5
     """A candidate replaces the fitted joint when it explains this fraction more of the
     frames' change from the rest state (its loss below the rest state's)..."""
+    appearance_min_explained: float = 0.03
+    """...and explains at least this much (the mean local NCC over the compared pixels
+    rises by this much from the rest state): a part the person hides, or seen edge-on,
+    changes the picture too little for the appearance to overrule the tracks..."""
+    appearance_track_margin_px: float = 0.3
+    """...or more than the fitted joint, when the tracks' median error under it (states
+    re-chosen on the tracks) is at most this much worse..."""
     appearance_same_axis_deg: float = 10.0
     """...and it is not the same joint: its axis more than this from the fitted one's..."""
     appearance_same_pivot_m: float = 0.05
@@ -754,6 +762,23 @@ class Stage1Config:
                               f"{self.state_search_steps}")
         if not (self.state_search_deg > 0 and self.state_search_m > 0):
             raise ArthoiError("stage1.state_search_deg and state_search_m must be > 0")
+        for name in ("appearance_steps", "ncc_window", "appearance_blur"):
+            v = getattr(self, name)
+            if v < 1 or v % 2 == 0 or (name == "appearance_steps" and v < 3):
+                raise ArthoiError(f"stage1.{name} must be odd and >= "
+                                  f"{3 if name == 'appearance_steps' else 1}, got {v}")
+        for name in ("appearance_frames", "appearance_finalists", "appearance_max_side"):
+            if getattr(self, name) < 1:
+                raise ArthoiError(f"stage1.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("appearance_range_deg", "appearance_range_m", "appearance_same_axis_deg",
+                     "appearance_same_pivot_m"):
+            if not getattr(self, name) > 0:
+                raise ArthoiError(f"stage1.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("appearance_smooth", "appearance_reach", "appearance_min_std",
+                     "appearance_margin", "appearance_min_explained",
+                     "appearance_track_margin_px"):
+            if getattr(self, name) < 0:
+                raise ArthoiError(f"stage1.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("track_iterations", "render_iterations", "joint_iterations",
                      "human_margin_px"):
             if getattr(self, name) < 0:

@@ -1,4 +1,4 @@
-"""Stage I, step 9: the fitted joint checked against the video's appearance.
+"""Stage I, step 9 (docs/stage1.md): the fitted joint checked against the video's appearance.
 
 The tracks choose the joint (:func:`arthoi.stage1.joint.select_joint`). Where few of them
 are on the part, or the person drags them, that choice can be wrong while the frames show
@@ -122,7 +122,7 @@ def appearance_losses(data: MotionData, layers: Layers, t: int, P: torch.Tensor)
     cover = 1 - (1 - f_a) * (1 - b_a)
     defined = (data.valid[t][None] & ((cover > 0.5) | known)).to(comp.dtype)
     frame = data.frames[t]
-    if layers.blur > 1:  # a wider basin for a coarse grid of states
+    if layers.blur > 1:  # a wider basin for a grid of states
         def blur(v, w):
             return _box(w * v, layers.blur) / _box(w, layers.blur).clamp_min(1e-6)
 
@@ -272,7 +272,8 @@ def _differs(a: Joint, b: Joint, c: Stage1Config) -> bool:
 
 
 def check_joint(coarse: MotionData, fine: MotionData, joint: Joint, moved: np.ndarray,
-                all_means: np.ndarray, box_means: np.ndarray) -> tuple[Joint | None, dict]:
+                all_means: np.ndarray, box_means: np.ndarray, track_errors=None
+                ) -> tuple[Joint | None, dict]:
     """Compare the fitted ``joint`` (revolute or prismatic) with the box-edge candidates
     (:func:`candidate_joints` of ``box_means``) on ``appearance_frames`` of the ``moved``
     [T] frames (world frame throughout).
@@ -284,10 +285,14 @@ def check_joint(coarse: MotionData, fine: MotionData, joint: Joint, moved: np.nd
     crop; the ``appearance_finalists`` best unlike the fitted joint, and the fitted joint
     (also at its own states), are searched again around those states on the ``fine`` one,
     which decides. Returns (the candidate to use instead — its states on every frame
-    interpolated from the checked ones — or None, evidence). A candidate replaces the joint
-    only when it explains ``1 + appearance_margin`` times as much and it is not the same
-    joint (axis within ``appearance_same_axis_deg``, pivot line within
-    ``appearance_same_pivot_m``)."""
+    chosen on every frame by :func:`chain_states` — or None, evidence). The best candidate
+    unlike the fitted joint (axis more than ``appearance_same_axis_deg`` off, or pivot line
+    farther than ``appearance_same_pivot_m``) replaces it when it explains at least
+    ``appearance_min_explained`` and either ``1 + appearance_margin`` times as much as the
+    fitted joint, or more and the tracks as well: ``track_errors(candidate)`` (None: no
+    tracks) returns the tracks' median error (px) under the fitted joint and the candidate,
+    which may be at most ``appearance_track_margin_px`` worse. Where the tracks tell the two
+    joints apart they keep their say; where they cannot, the frames decide."""
     c = fine.config
     T = fine.num_frames
     ids = np.nonzero(moved)[0]
@@ -296,8 +301,7 @@ def check_joint(coarse: MotionData, fine: MotionData, joint: Joint, moved: np.nd
         return None, {}
     frames = np.unique(ids[np.linspace(0, len(ids) - 1, min(c.appearance_frames, len(ids)))
                            .round().astype(int)])
-    layers = {id(coarse): static_layer(coarse, c.appearance_coarse_blur),
-              id(fine): static_layer(fine, 3)}
+    layers = {id(d): static_layer(d, c.appearance_blur) for d in (coarse, fine)}
     eye = torch.eye(4)[None]
     rest = {id(d): np.array([appearance_losses(d, layers[id(d)], int(t), eye)[0]
                              for t in frames]) for d in (coarse, fine)}
@@ -331,13 +335,24 @@ def check_joint(coarse: MotionData, fine: MotionData, joint: Joint, moved: np.nd
                 "candidates": [{"type": j.type, "axis": j.axis.tolist(),
                                 "pivot": j.pivot.tolist(), "explained": g, "coarse": g0}
                                for g, j, _, g0 in final]}
-    if final and final[0][0] > 0 and final[0][0] >= (1 + c.appearance_margin) * g_fit:
-        evidence.update(replaced=True, chosen_explained=final[0][0])
-        win = final[0][1]
-        states = chain_states(coarse, fine, layers[id(coarse)], layers[id(fine)], win, moved,
-                              span(win), c)
-        return with_states(win, states), evidence
-    return None, evidence
+    if not final or final[0][0] < c.appearance_min_explained or final[0][0] <= g_fit:
+        return None, evidence
+    gain, win = final[0][:2]
+    alt = with_states(win, chain_states(coarse, fine, layers[id(coarse)], layers[id(fine)], win,
+                                        moved, span(win), c))
+    if gain >= (1 + c.appearance_margin) * g_fit:
+        evidence["reason"] = "the candidate explains the frames clearly better"
+    else:
+        errs = None if track_errors is None else track_errors(alt)
+        if errs is None:
+            return None, evidence
+        evidence["fitted_track_px"], evidence["chosen_track_px"] = errs
+        if not errs[1] <= errs[0] + c.appearance_track_margin_px:
+            return None, evidence
+        evidence["reason"] = ("the candidate explains the frames better and the tracks as "
+                              "well")
+    evidence.update(replaced=True, chosen_explained=gain)
+    return alt, evidence
 
 
 def chain_states(coarse: MotionData, fine: MotionData, coarse_layers: Layers,

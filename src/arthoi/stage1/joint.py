@@ -440,6 +440,20 @@ def _quadratic_polish(states: np.ndarray, cost: np.ndarray, seen: np.ndarray,
     return np.clip(np.linalg.solve(M, rhs), lo, hi)
 
 
+def track_states(data: MotionData, joint: Joint, half: float, steps: int = 41) -> Joint:
+    """The joint with each frame's state re-chosen on the tracks (and binding) alone: the best
+    of ``steps`` states within ``half`` (rad or m) of the current one; frames without a seen
+    track, and frame 0, keep theirs."""
+    states = joint.states.copy()
+    offsets = np.linspace(-half, half, steps)
+    for t in range(1, data.num_frames):
+        if not bool(data.track_vis[t].any()):
+            continue
+        cand = states[t] + offsets
+        states[t] = cand[int(_state_costs(data, joint, t, cand, False).argmin())]
+    return with_states(joint, states)
+
+
 def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
     """Re-choose every frame's joint state along the fitted axis by exhaustive 1-D search.
 
@@ -493,4 +507,5 @@ def search_states(data: MotionData, joint: Joint, moved: np.ndarray) -> Joint:
 
 __all__ = ["ArticulationError", "Joint", "choose_joint", "fit_prismatic", "fit_revolute",
            "free_joint", "refine_joint", "search_states", "select_joint", "track_error_px",
+           "track_states",
            "with_states"]

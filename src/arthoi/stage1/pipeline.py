@@ -30,7 +30,7 @@ from arthoi.errors import ArthoiError
 from arthoi.runtime import torch_threads
 from arthoi.scene.format import Scene
 from arthoi.stage1.joint import (ArticulationError, Joint, refine_joint, search_states,
-                                 select_joint)
+                                 select_joint, track_error_px, track_states)
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
 from arthoi.stage1.motion import (FrameMotion, keep_tracks, prepare, solve_frames,
@@ -204,20 +204,27 @@ def _load_mesh(scene: Scene):
 
 
 def _check_appearance(g, labels, mesh, scene: Scene, obs, moved, joint, data, c):
-    """Step 9 (``stage1.appearance``): the joint the frames' appearance prefers among the
-    fitted one and the part's box-edge hinges and box-axis slides; a replacement gets its
-    states searched again with every loss. Returns (joint, evidence)."""
+    """docs/stage1.md step 9 (``stage1.appearance``): the joint the frames' appearance
+    prefers among the fitted one and the part's box-edge hinges and box-axis slides; a
+    replacement gets its states searched again with every loss. Returns (joint, evidence)."""
     from arthoi.stage1.appearance import appearance_data, check_joint, part_box_points
     from arthoi.stage1.labels import piece_ids
+
+    def track_errors(alt):
+        if not len(data.track_x):
+            return None
+        half = np.deg2rad(10.0) if alt.type == "revolute" else 0.05
+        return (track_error_px(data, joint), track_error_px(data, track_states(data, alt, half)))
 
     views = [appearance_data(g, labels, scene.camera, obs.frames, obs.human_masks,
                              obs.object_mask, moved, c, scale) for scale in (0.5, 1.0)]
     box = part_box_points(g.means, labels, piece_ids(g.means, mesh))
-    alt, evidence = check_joint(*views, joint, moved, g.means, box)
+    alt, evidence = check_joint(*views, joint, moved, g.means, box, track_errors)
     if alt is None:
         return joint, evidence
-    alt.extra["replaced"] = {"type": joint.type, "axis": joint.axis.tolist(),
-                             "pivot": joint.pivot.tolist(), "states": joint.states.tolist()}
+    evidence["replaced_joint"] = {"type": joint.type, "axis": joint.axis.tolist(),
+                                  "pivot": joint.pivot.tolist(),
+                                  "states": joint.states.tolist()}
     return search_states(data, alt, moved), evidence
 
 
