@@ -284,8 +284,8 @@ def check_joint(coarse: MotionData, fine: MotionData, joint: Joint, moved: np.nd
     drop out). Every candidate's states are searched over its whole range on the ``coarse``
     crop; the ``appearance_finalists`` best unlike the fitted joint, and the fitted joint
     (also at its own states), are searched again around those states on the ``fine`` one,
-    which decides. Returns (the candidate to use instead — its states on every frame
-    chosen on every frame by :func:`chain_states` — or None, evidence). The best candidate
+    which decides. Returns (the candidate to use instead, its states on every frame chosen
+    by :func:`chain_states`, or None; evidence). The best candidate
     unlike the fitted joint (axis more than ``appearance_same_axis_deg`` off, or pivot line
     farther than ``appearance_same_pivot_m``) replaces it when it explains at least
     ``appearance_min_explained`` and either ``1 + appearance_margin`` times as much as the
@@ -323,7 +323,7 @@ def check_joint(coarse: MotionData, fine: MotionData, joint: Joint, moved: np.nd
     first.sort(key=lambda x: -x[0])
     spacing = lambda j: 2 * span(j) / (c.appearance_steps - 1)  # noqa: E731
     own = frame_costs_at(fine, layers[id(fine)], joint, frames)
-    s_fit, g_fit = search(fine, joint, joint.states[frames], spacing(joint), 5, 2)
+    _, g_fit = search(fine, joint, joint.states[frames], spacing(joint), 5, 2)
     g_fit = max(g_fit, float((rest[id(fine)] - own).mean()))
     final = []
     for g0, cand, s0 in first[:c.appearance_finalists]:
