@@ -811,7 +811,8 @@ def _opaque_door_clip(T: int = 6):
 def test_appearance_check_replaces_a_wrong_joint_with_the_hinge_the_frames_show():
     """The door's frames and no track: a slide fitted where the door swings is replaced by
     the hinge on the door's left edge, with states within a few degrees of the swing; the
-    true hinge, fitted, stays. The check's composite of the static and moving layers equals
+    true hinge, fitted, stays. Explaining the frames better but not by the margin, the
+    hinge replaces the slide only if the tracks fit it about as well. The check's composite of the static and moving layers equals
     the whole object's rendering where they do not interleave."""
     import torch
 
@@ -849,6 +850,18 @@ def test_appearance_check_replaces_a_wrong_joint_with_the_hinge_the_frames_show(
                               poses), truth)
     kept, ev = check_joint(*views, hinge, moved, g.means, g.means[labels])
     assert kept is None and not ev["replaced"]
+    # Without the clear margin, the better candidate needs the tracks' consent.
+    import dataclasses
+
+    strict = [dataclasses.replace(v, config=dataclasses.replace(
+        v.config, appearance_margin=100.0)) for v in views]
+    alt, ev = check_joint(*strict, slide, moved, g.means, g.means[labels],
+                          track_errors=lambda j: (1.0, 1.2))
+    assert ev["replaced"] and "tracks as well" in ev["reason"] and alt.type == "revolute"
+    for errs in (lambda j: (0.5, 2.0), None):
+        kept, ev = check_joint(*strict, slide, moved, g.means, g.means[labels],
+                               track_errors=errs)
+        assert kept is None and not ev["replaced"]
 
 
 def test_candidate_joints_lie_on_the_part_box_edges_in_the_object_frame():
