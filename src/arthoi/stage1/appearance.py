@@ -390,5 +390,5 @@ def frame_costs_at(data: MotionData, layers: Layers, joint: Joint,
                      for i, t in enumerate(frames)])
 
 
-__all__ = ["Layers", "appearance_losses", "best_states", "candidate_joints", "check_joint",
-           "local_ncc", "static_layer"]
+__all__ = ["Layers", "appearance_data", "appearance_losses", "best_states", "candidate_joints",
+           "chain_states", "check_joint", "local_ncc", "part_box_points", "static_layer"]
