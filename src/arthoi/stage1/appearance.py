@@ -385,9 +385,8 @@ def chain_states(coarse: MotionData, fine: MotionData, coarse_layers: Layers,
 def frame_costs_at(data: MotionData, layers: Layers, joint: Joint,
                    frames: np.ndarray) -> np.ndarray:
     """The appearance loss of ``joint`` at its own state on each of ``frames``."""
-    P = _matrices(joint, joint.states[frames])
-    return np.array([appearance_losses(data, layers, int(t), P[i:i + 1])[0]
-                     for i, t in enumerate(frames)])
+    return np.array([frame_costs(data, layers, joint, int(t), joint.states[t:t + 1])[0]
+                     for t in frames])
 
 
 __all__ = ["Layers", "appearance_data", "appearance_losses", "best_states", "candidate_joints",
