@@ -606,6 +606,27 @@ def test_components_label_hidden_gaussians_and_propagation():
     assert group_by_components(means, votes, mesh, min_observed=0.05)[:300].all()
 
 
+def test_piece_ids_exact_along_a_door_edge():
+    """Gaussians on a door 2 mm from its carcass join the door, however close to the gap."""
+    import trimesh
+
+    from arthoi.stage1.labels import piece_ids
+
+    door = trimesh.creation.box([0.6, 0.02, 1.8])
+    carcass = trimesh.creation.box([0.6, 0.6, 1.8])
+    carcass.apply_translation([0, -0.312, 0])  # a 2 mm gap between the two
+    mesh = trimesh.util.concatenate([door, carcass])
+    rng = np.random.default_rng(0)
+    # Points on the door's back face and the carcass's front face, 1 mm either side of the gap.
+    xz = rng.uniform([-0.3, -0.9], [0.3, 0.9], (400, 2))
+    on_door = np.c_[xz[:, 0], np.full(400, -0.009), xz[:, 1]]
+    on_carcass = np.c_[xz[:, 0], np.full(400, -0.013), xz[:, 1]]
+    ids = piece_ids(np.concatenate([on_door, on_carcass]), mesh)
+    door_id = ids[0]
+    assert (ids[:400] == door_id).all() and (ids[400:] != door_id).all()
+    assert piece_ids(on_door, door) is None and piece_ids(on_door, None) is None
+
+
 def test_binding_keeps_only_quasi_static_pairs():
     from arthoi.perception.object_view import render_object
     from arthoi.scene.format import Camera

@@ -179,29 +179,32 @@ def binding_pairs(means: np.ndarray, labels: np.ndarray, camera: Camera, depth0:
     return pairs
 
 
-def piece_ids(means: np.ndarray, mesh, samples: int = 3000) -> np.ndarray | None:
-    """[N] int: the connected piece of ``mesh`` whose surface is nearest each Gaussian centre
-    of ``means`` [N, 3] (world, initial state); None when the mesh is missing or in one
-    piece."""
-    from scipy.spatial import cKDTree
+def piece_ids(means: np.ndarray, mesh) -> np.ndarray | None:
+    """[N] int: the connected piece of ``mesh`` (faces joined by shared edges) whose surface is
+    nearest each Gaussian centre of ``means`` [N, 3] (world, initial state), by the exact
+    point-to-triangle distance; None when the mesh is missing or in one piece. (Sampled
+    surface points misassign the Gaussians along a door's edge, millimetres from the carcass:
+    3000 samples capped the generated scenes' piece-level part IoU at 0.83-0.88.)"""
+    import igl
+    import trimesh
 
-    if mesh is None:
+    if mesh is None or len(mesh.faces) == 0:
         return None
-    pieces = mesh.split(only_watertight=False)
-    if len(pieces) < 2:
+    comps = trimesh.graph.connected_components(mesh.face_adjacency,
+                                               nodes=np.arange(len(mesh.faces)))
+    if len(comps) < 2:
         return None
-    pts, owner = [], []
-    for k, piece in enumerate(pieces):
-        n = int(np.clip(samples * piece.area / mesh.area, 64, samples))
-        pts.append(np.concatenate([piece.sample(n, seed=k), piece.vertices]))
-        owner.append(np.full(len(pts[-1]), k))
-    _, nn = cKDTree(np.concatenate(pts)).query(means, k=1)
-    return np.concatenate(owner)[nn]
+    face_piece = np.empty(len(mesh.faces), np.int64)
+    for k, faces in enumerate(comps):
+        face_piece[faces] = k
+    _, face, _ = igl.point_mesh_squared_distance(
+        np.ascontiguousarray(means, np.float64), np.ascontiguousarray(mesh.vertices, np.float64),
+        np.ascontiguousarray(mesh.faces, np.int64))
+    return face_piece[np.asarray(face, np.int64)]
 
 
 def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
-                        min_share: float = 0.6, samples: int = 3000,
-                        min_observed: float = 0.25) -> np.ndarray:
+                        min_share: float = 0.6, min_observed: float = 0.25) -> np.ndarray:
     """Labels made consistent over the collision mesh's connected pieces.
 
     A mesh made of separate rigid pieces (a door slab, a handle, a carcass wall) says which
@@ -216,7 +219,7 @@ def group_by_components(means: np.ndarray, votes: LabelVotes, mesh,
         means: [N, 3] Gaussian centres (world, initial state). mesh: a trimesh.Trimesh or None.
     """
     labels = votes.labels.copy()
-    comp = piece_ids(means, mesh, samples)
+    comp = piece_ids(means, mesh)
     if comp is None:
         return labels
     for k in range(int(comp.max()) + 1):
