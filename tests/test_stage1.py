@@ -916,3 +916,117 @@ def test_candidate_joints_lie_on_the_part_box_edges_in_the_object_frame():
     d = [np.linalg.norm((j.pivot - want)[:2]) for j in cands
          if j.type == "revolute" and abs(j.axis[2]) > 0.99]
     assert min(d) < 0.01
+
+
+def test_belonging_takes_the_handle_and_the_hidden_box_not_the_body():
+    """A drawer front with a handle, a box behind it (hidden) and a carcass: the handle and
+    the box belong to the front; the carcass panels and the other front do not."""
+    from arthoi.stage1.part_search import Pieces, belonging
+
+    # pieces: 0 carcass side, 1 carcass top, 2 front, 3 handle, 4 box (hidden), 5 other front
+    gaps = np.full((6, 6), 0.3)
+    np.fill_diagonal(gaps, 0.0)
+    for a, b, d in [(0, 1, 0.0), (2, 0, 0.0), (2, 1, 0.0), (3, 2, 0.0), (4, 2, 0.0),
+                    (4, 0, 0.005), (5, 0, 0.0), (5, 2, 0.006)]:
+        gaps[a, b] = gaps[b, a] = d
+    sizes = np.array([4000, 2600, 1200, 60, 4300, 1200])
+    pieces = Pieces(np.zeros(1, int), gaps, sizes)
+    shown = np.array([True, True, True, True, False, True])
+    np.testing.assert_array_equal(belonging(pieces, 2, shown, 5e-4),
+                                  [False, False, True, True, True, False])
+    # The box touching the carcass too is the carcass's (a shelf), not the front's.
+    gaps[4, 0] = gaps[0, 4] = 0.0
+    assert not belonging(pieces, 2, shown, 5e-4)[4]
+    # Another front is no hypothesis's handle: shown and as large as the front.
+    assert not belonging(pieces, 5, shown, 5e-4)[2]
+
+
+def test_frame_change_reads_motion_not_the_person():
+    """1 - local NCC against frame 0: zero on an unchanged frame, large where a textured
+    patch moved, undefined under the person and on flat frame-0 pixels."""
+    from arthoi.stage1.part_search import frame_change
+
+    rng = np.random.default_rng(0)
+    f0 = np.clip(rng.normal(128, 40, (40, 60, 3)), 0, 255).astype(np.uint8)
+    f0[:, 50:] = 100  # flat
+    f1 = f0.copy()
+    f1[5:20, 5:20] = np.roll(f0[5:20, 5:20], 4, axis=1)
+    frames = np.stack([f0, f0, f1])
+    person = np.zeros((3, 40, 60), bool)
+    person[2, 30:, :20] = True
+    px = np.array([[10.0, 12.0], [35.0, 30.0], [10.0, 35.0], [55.0, 10.0]])
+    ch = frame_change(frames, person, px, person_margin_px=1)
+    np.testing.assert_allclose(ch[1, :3], 0.0, atol=1e-3)
+    assert ch[2, 0] > 0.5 and abs(ch[2, 1]) < 1e-3
+    assert np.isnan(ch[2, 2]) and np.isnan(ch[:, 3]).all()
+
+
+def test_part_search_finds_the_door_and_its_hinge_from_the_frames():
+    """No track: among the mesh's pieces (the door, a static panel beside it, a carcass) the
+    frames show the door turning on its left edge; a static clip shows no part moving."""
+    import dataclasses
+
+    import trimesh
+
+    from arthoi.perception.object_view import render_object
+    from arthoi.stage1.part_search import search_part
+
+    g, labels, cam, poses, _, _ = _opaque_door_clip(T=6)
+    n = int(labels.sum())
+    # A static panel beside the door, with its own texture.
+    panel = g.means[:n] + np.array([0.55, 0.0, 0.0], np.float32)
+    g = dataclasses.replace(
+        g, means=np.concatenate([g.means, panel]),
+        quats=np.concatenate([g.quats, g.quats[:n]]),
+        log_scales=np.concatenate([g.log_scales, g.log_scales[:n]]),
+        opacity_logits=np.concatenate([g.opacity_logits, g.opacity_logits[:n]]),
+        sh_dc=np.concatenate([g.sh_dc, g.sh_dc[:n][::-1]]))
+    labels = np.r_[labels, np.zeros(n, bool)]
+    frames, _ = _render_clip(g, labels, cam, poses)
+    door = trimesh.creation.box([0.5, 0.01, 0.7])
+    door.apply_translation([0.0, 0.0, 0.6])
+    side = door.copy()
+    side.apply_translation([0.55, 0.0, 0.0])
+    body = trimesh.creation.box([0.6, 0.48, 0.2])
+    body.apply_translation([0.0, -0.26, 0.1])
+    mesh = trimesh.util.concatenate([door, side, body])
+    view = render_object(g, cam)
+    c = Stage1Config(appearance_frames=3)
+    none = np.zeros(frames.shape[:3], bool)
+    found = search_part(g, mesh, cam, frames, none, view.alpha[0], view.depth[0], c)
+    assert found is not None
+    got, joint, moved, ev = found
+    np.testing.assert_array_equal(got, labels)
+    assert ev["explained"] >= c.appearance_min_explained
+    assert ev["runner_up_explained"] < 0.5 * ev["explained"]
+    assert joint.type == "revolute" and abs(joint.axis[2]) > 0.999
+    assert np.linalg.norm(joint.pivot[:2] - [-0.25, 0.0]) < 0.01
+    truth = np.radians(np.linspace(0, 60, len(poses)))
+    sign = np.sign(joint.axis[2])
+    assert np.abs(np.degrees(sign * joint.states - truth)).max() < 4.0
+    assert moved[1:].all()
+    still = np.repeat(frames[:1], len(frames), 0)
+    c = dataclasses.replace(c, search_parts=1)
+    found = search_part(g, mesh, cam, still, none, view.alpha[0], view.depth[0], c)
+    assert found is None or found[3]["explained"] < c.appearance_min_explained
+
+
+def test_mesh_parts_glue_a_screen_to_its_lid_not_the_lid_to_its_base():
+    """A screen lying on its lid is one rigid unit with it; the lid meets the base along an
+    edge only and stays a unit of its own. Gaussians go to their nearest piece's unit."""
+    import trimesh
+
+    from arthoi.stage1.part_search import mesh_parts
+
+    base = trimesh.creation.box([0.34, 0.22, 0.02])
+    base.apply_translation([0, 0, 0.01])
+    lid = trimesh.creation.box([0.34, 0.01, 0.21])
+    lid.apply_translation([0, 0.115, 0.125])  # stands on the base's back edge
+    screen = trimesh.creation.box([0.30, 0.002, 0.17])
+    screen.apply_translation([0, 0.109, 0.125])  # on the lid's front face
+    mesh = trimesh.util.concatenate([base, lid, screen])
+    means = np.array([[0, 0, 0.02], [0, 0.12, 0.15], [0, 0.108, 0.12]])
+    parts = mesh_parts(means, mesh, 5e-4, 0.15)
+    assert len(parts.sizes) == 2
+    assert parts.of[1] == parts.of[2] != parts.of[0]
+    assert parts.gaps[0, 1] < 1e-3

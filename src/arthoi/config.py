@@ -718,6 +718,31 @@ class Stage1Config:
     """...and it is not the same joint: its axis more than this from the fitted one's..."""
     appearance_same_pivot_m: float = 0.05
     """...or (hinges) its axis line farther than this from the fitted one's."""
+    appearance_search: bool = True
+    """When the tracks cannot find the moving part (too few move, or the part they move
+    disagrees with the masks), look for it in the frames' appearance: each rigid unit of
+    the object's mesh with each of its box-edge hinges and box-axis slides
+    (``stage1.part_search``); the best answers when it explains at least
+    ``appearance_min_explained``."""
+    search_parts: int = 4
+    """Units tried, those whose frame-0 pixels change most first."""
+    search_touch_m: float = 0.0005
+    """Mesh pieces this close (metres) are one rigid unit (a handle on its door); an
+    articulated part keeps a clearance from the body."""
+    search_glue: float = 0.15
+    """Mesh pieces are one rigid unit where one lies on the other over this share of its
+    surface (a screen on its lid); a door meets its carcass along an edge (~2 %)."""
+    search_min_seen: int = 20
+    """A unit with fewer Gaussians on frame 0's visible surface is not a hypothesis (it
+    moves with the nearest one, or stays)."""
+    relabel_pieces: bool = True
+    """After the joint is found, make each mesh piece wholly moving or static as the frames
+    prefer at the joint's states (``part_search.relabel_pieces``)..."""
+    relabel_min_gain: float = 1e-4
+    """...flipping a piece when that lowers the appearance loss by more than this."""
+    search_onset: float = 0.25
+    """The motion starts at the first frame whose object pixels differ from frame 0's by
+    this fraction of the clip's largest difference."""
 
     def validate(self) -> None:
         if self.num_threads < 0:
@@ -767,13 +792,21 @@ class Stage1Config:
             if v < 1 or v % 2 == 0 or (name == "appearance_steps" and v < 3):
                 raise ArthoiError(f"stage1.{name} must be odd and >= "
                                   f"{3 if name == 'appearance_steps' else 1}, got {v}")
-        for name in ("appearance_frames", "appearance_finalists", "appearance_max_side"):
+        for name in ("appearance_frames", "appearance_finalists", "appearance_max_side",
+                     "search_parts"):
             if getattr(self, name) < 1:
                 raise ArthoiError(f"stage1.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("appearance_range_deg", "appearance_range_m", "appearance_same_axis_deg",
                      "appearance_same_pivot_m"):
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage1.{name} must be > 0, got {getattr(self, name)}")
+        if self.search_touch_m < 0 or self.search_min_seen < 0 or self.relabel_min_gain < 0:
+            raise ArthoiError("stage1.search_touch_m, search_min_seen and relabel_min_gain "
+                              "must be >= 0")
+        if not 0 < self.search_glue <= 1:
+            raise ArthoiError(f"stage1.search_glue must be in (0, 1], got {self.search_glue}")
+        if not 0 < self.search_onset < 1:
+            raise ArthoiError(f"stage1.search_onset must be in (0, 1), got {self.search_onset}")
         for name in ("appearance_smooth", "appearance_reach", "appearance_min_std",
                      "appearance_margin", "appearance_min_explained",
                      "appearance_track_margin_px"):

@@ -180,25 +180,51 @@ def _object_axes(all_means: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, np.array([0.0, 0.0, 1.0])], 1)
 
 
-def candidate_joints(all_means: np.ndarray, box_means: np.ndarray, T: int) -> list[Joint]:
-    """Hinges along the 12 edges of the box of ``box_means`` [M, 3] in the object's frame
-    and slides along the box's 3 axes, each with zero states over T frames (world frame)."""
-    E = _object_axes(all_means)
-    local = box_means @ E  # coordinates along the object's axes
+def _part_axes(box_means: np.ndarray) -> np.ndarray:
+    """[3, 3] columns: the principal axes of the part's points (a tilted lid's width, height
+    and thickness)."""
+    X = box_means - box_means.mean(0)
+    _, _, Vt = np.linalg.svd(X, full_matrices=False)
+    E = Vt.T.copy()
+    if np.linalg.det(E) < 0:
+        E[:, 2] *= -1
+    return E
+
+
+def _box_hinges(E: np.ndarray, box_means: np.ndarray, T: int) -> list[Joint]:
+    """Hinges along the 12 edges of the box of ``box_means`` in the frame of E's columns."""
+    local = box_means @ E
     lo, hi = local.min(0), local.max(0)
     mid = (lo + hi) / 2
     out = []
-    zero = np.zeros(T)
-    eye = np.repeat(np.eye(4)[None], T, 0)
     for k in range(3):
         others = [i for i in range(3) if i != k]
         for a in (lo[others[0]], hi[others[0]]):
             for b in (lo[others[1]], hi[others[1]]):
                 q = mid.copy()
                 q[others[0]], q[others[1]] = a, b
-                out.append(Joint("revolute", E[:, k].copy(), E @ q, zero.copy(), eye.copy()))
+                out.append(Joint("revolute", E[:, k].copy(), E @ q, np.zeros(T),
+                                 np.repeat(np.eye(4)[None], T, 0)))
+    return out
+
+
+def candidate_joints(all_means: np.ndarray, box_means: np.ndarray, T: int,
+                     same_deg: float = 5.0) -> list[Joint]:
+    """Hinges along the 12 edges of the box of ``box_means`` [M, 3] in the object's frame
+    and slides along the box's 3 axes, each with zero states over T frames (world frame);
+    and, when the part's principal axes are more than ``same_deg`` from the object's (a lid
+    tilted open), the hinges along the edges of its box in those axes too."""
+    E = _object_axes(all_means)
+    out = _box_hinges(E, box_means, T)
+    mid = E @ ((box_means @ E).min(0) + (box_means @ E).max(0)) / 2
     for k in range(3):
-        out.append(Joint("prismatic", E[:, k].copy(), E @ mid, zero.copy(), eye.copy()))
+        out.append(Joint("prismatic", E[:, k].copy(), mid.copy(), np.zeros(T),
+                         np.repeat(np.eye(4)[None], T, 0)))
+    if len(box_means) >= 3:
+        A = _part_axes(box_means)
+        cos = np.abs(E.T @ A).max(0)
+        if np.degrees(np.arccos(np.clip(cos.min(), 0.0, 1.0))) > same_deg:
+            out += _box_hinges(A, box_means, T)
     return out
 
 
@@ -294,52 +320,23 @@ def check_joint(coarse: MotionData, fine: MotionData, joint: Joint, moved: np.nd
     which may be at most ``appearance_track_margin_px`` worse. Where the tracks tell the two
     joints apart they keep their say; where they cannot, the frames decide."""
     c = fine.config
-    T = fine.num_frames
-    ids = np.nonzero(moved)[0]
-    ids = ids[ids > 0]
-    if len(ids) == 0:
+    frames = check_frames(moved, c.appearance_frames)
+    if len(frames) == 0:
         return None, {}
-    frames = np.unique(ids[np.linspace(0, len(ids) - 1, min(c.appearance_frames, len(ids)))
-                           .round().astype(int)])
-    layers = {id(d): static_layer(d, c.appearance_blur) for d in (coarse, fine)}
-    eye = torch.eye(4)[None]
-    rest = {id(d): np.array([appearance_losses(d, layers[id(d)], int(t), eye)[0]
-                             for t in frames]) for d in (coarse, fine)}
-
-    def search(d, j, centres, half, steps, rounds=0):
-        s, cost = best_states(d, layers[id(d)], j, frames, centres, half, steps, rounds)
-        return s, float((rest[id(d)] - cost).mean())
-
-    def span(j):
-        return np.deg2rad(c.appearance_range_deg) if j.type == "revolute" \
-            else c.appearance_range_m
-
-    zeros = np.zeros(len(frames))
-    first = []
-    for cand in candidate_joints(all_means, box_means, T):
-        if _differs(cand, joint, c):
-            s, gain = search(coarse, cand, zeros, span(cand), c.appearance_steps)
-            first.append((gain, cand, s))
-    first.sort(key=lambda x: -x[0])
-    spacing = lambda j: 2 * span(j) / (c.appearance_steps - 1)  # noqa: E731
-    own = frame_costs_at(fine, layers[id(fine)], joint, frames)
-    _, g_fit = search(fine, joint, joint.states[frames], spacing(joint), 5, 2)
-    g_fit = max(g_fit, float((rest[id(fine)] - own).mean()))
-    final = []
-    for g0, cand, s0 in first[:c.appearance_finalists]:
-        s, gain = search(fine, cand, s0, spacing(cand), 5, 2)
-        final.append((gain, cand, s, g0))
-    final.sort(key=lambda x: -x[0])
-    evidence = {"rest_appearance_loss": float(rest[id(fine)].mean()), "fitted_explained": g_fit,
-                "frames": frames.tolist(), "replaced": False,
-                "candidates": [{"type": j.type, "axis": j.axis.tolist(),
-                                "pivot": j.pivot.tolist(), "explained": g, "coarse": g0}
-                               for g, j, _, g0 in final]}
+    scorer = Scorer(coarse, fine, frames)
+    _, final = scorer.rank([j for j in candidate_joints(all_means, box_means,
+                                                            fine.num_frames)
+                                if _differs(j, joint, c)])
+    own = frame_costs_at(fine, scorer.layers[id(fine)], joint, frames)
+    _, g_fit = scorer.search(fine, joint, joint.states[frames], scorer.spacing(joint), 5, 2)
+    g_fit = max(g_fit, float((scorer.rest[id(fine)] - own).mean()))
+    evidence = {"rest_appearance_loss": float(scorer.rest[id(fine)].mean()),
+                "fitted_explained": g_fit, "frames": frames.tolist(), "replaced": False,
+                "candidates": candidate_evidence(final)}
     if not final or final[0][0] < c.appearance_min_explained or final[0][0] <= g_fit:
         return None, evidence
     gain, win = final[0][:2]
-    alt = with_states(win, chain_states(coarse, fine, layers[id(coarse)], layers[id(fine)], win,
-                                        moved, span(win), c))
+    alt = scorer.chained(win, moved)
     if gain >= (1 + c.appearance_margin) * g_fit:
         evidence["reason"] = "the candidate explains the frames clearly better"
     else:
@@ -353,6 +350,73 @@ def check_joint(coarse: MotionData, fine: MotionData, joint: Joint, moved: np.nd
                               "well")
     evidence.update(replaced=True, chosen_explained=gain)
     return alt, evidence
+
+
+def check_frames(moved: np.ndarray, n: int) -> np.ndarray:
+    """Up to n frames evenly spread over the ``moved`` [T] frames after frame 0."""
+    ids = np.nonzero(moved)[0]
+    ids = ids[ids > 0]
+    if len(ids) == 0:
+        return ids
+    return np.unique(ids[np.linspace(0, len(ids) - 1, min(n, len(ids))).round().astype(int)])
+
+
+def candidate_evidence(final: list) -> list[dict]:
+    return [{"type": j.type, "axis": j.axis.tolist(), "pivot": j.pivot.tolist(),
+             "explained": g, "coarse": g0} for g, j, _, g0 in final]
+
+
+class Scorer:
+    """Candidate joints scored on ``frames`` of a (``coarse``, ``fine``) pair of crops: each
+    by the change it explains, the mean over the frames of how much its best state lowers
+    the appearance loss below the part's at rest."""
+
+    def __init__(self, coarse: MotionData, fine: MotionData, frames: np.ndarray):
+        c = fine.config
+        self.coarse, self.fine, self.frames, self.config = coarse, fine, frames, c
+        self.layers = {id(d): static_layer(d, c.appearance_blur) for d in (coarse, fine)}
+        eye = torch.eye(4)[None]
+        self.rest = {id(d): np.array([appearance_losses(d, self.layers[id(d)], int(t), eye)[0]
+                                      for t in frames]) for d in (coarse, fine)}
+
+    def search(self, d: MotionData, j: Joint, centres: np.ndarray, half: float, steps: int,
+               rounds: int = 0) -> tuple[np.ndarray, float]:
+        s, cost = best_states(d, self.layers[id(d)], j, self.frames, centres, half, steps,
+                              rounds)
+        return s, float((self.rest[id(d)] - cost).mean())
+
+    def span(self, j: Joint) -> float:
+        c = self.config
+        return np.deg2rad(c.appearance_range_deg) if j.type == "revolute" \
+            else c.appearance_range_m
+
+    def spacing(self, j: Joint) -> float:
+        return 2 * self.span(j) / (self.config.appearance_steps - 1)
+
+    def rank(self, candidates: list[Joint]) -> tuple[list, list]:
+        """Every candidate's states searched over its whole range on the coarse crop, the
+        ``appearance_finalists`` best again around those states on the fine one. Returns
+        (coarse, final): lists of (explained, joint, states on the frames[, coarse
+        explained]), best first."""
+        zeros = np.zeros(len(self.frames))
+        first = []
+        for cand in candidates:
+            s, gain = self.search(self.coarse, cand, zeros, self.span(cand),
+                                  self.config.appearance_steps)
+            first.append((gain, cand, s))
+        first.sort(key=lambda x: -x[0])
+        final = []
+        for g0, cand, s0 in first[:self.config.appearance_finalists]:
+            s, gain = self.search(self.fine, cand, s0, self.spacing(cand), 5, 2)
+            final.append((gain, cand, s, g0))
+        final.sort(key=lambda x: -x[0])
+        return first, final
+
+    def chained(self, j: Joint, moved: np.ndarray) -> Joint:
+        """``j`` with its states on every frame (:func:`chain_states`)."""
+        return with_states(j, chain_states(self.coarse, self.fine, self.layers[id(self.coarse)],
+                                           self.layers[id(self.fine)], j, moved,
+                                           self.span(j), self.config))
 
 
 def chain_states(coarse: MotionData, fine: MotionData, coarse_layers: Layers,

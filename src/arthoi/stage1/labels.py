@@ -179,13 +179,9 @@ def binding_pairs(means: np.ndarray, labels: np.ndarray, camera: Camera, depth0:
     return pairs
 
 
-def piece_ids(means: np.ndarray, mesh) -> np.ndarray | None:
-    """[N] int: the connected piece of ``mesh`` (faces joined by shared edges) whose surface is
-    nearest each Gaussian centre of ``means`` [N, 3] (world, initial state), by the exact
-    point-to-triangle distance; None when the mesh is missing or in one piece. (Sampled
-    surface points misassign the Gaussians along a door's edge, millimetres from the carcass:
-    3000 samples capped the generated scenes' piece-level part IoU at 0.83-0.88.)"""
-    import igl
+def mesh_pieces(mesh) -> np.ndarray | None:
+    """[F] int: each face's connected piece of ``mesh`` (faces joined by shared edges); None
+    when the mesh is missing or in one piece."""
     import trimesh
 
     if mesh is None or len(mesh.faces) == 0:
@@ -197,6 +193,20 @@ def piece_ids(means: np.ndarray, mesh) -> np.ndarray | None:
     face_piece = np.empty(len(mesh.faces), np.int64)
     for k, faces in enumerate(comps):
         face_piece[faces] = k
+    return face_piece
+
+
+def piece_ids(means: np.ndarray, mesh) -> np.ndarray | None:
+    """[N] int: the piece of ``mesh`` (:func:`mesh_pieces`) whose surface is
+    nearest each Gaussian centre of ``means`` [N, 3] (world, initial state), by the exact
+    point-to-triangle distance; None when the mesh is missing or in one piece. (Sampled
+    surface points misassign the Gaussians along a door's edge, millimetres from the carcass:
+    3000 samples capped the generated scenes' piece-level part IoU at 0.83-0.88.)"""
+    import igl
+
+    face_piece = mesh_pieces(mesh)
+    if face_piece is None:
+        return None
     _, face, _ = igl.point_mesh_squared_distance(
         np.ascontiguousarray(means, np.float64), np.ascontiguousarray(mesh.vertices, np.float64),
         np.ascontiguousarray(mesh.faces, np.int64))

@@ -14,7 +14,9 @@ and the :class:`~arthoi.perception.observe.Observations`; it never reads ``gt/``
 7. each frame's state searched along the joint;
 8. the joint checked against the frames' appearance (``stage1.appearance``): a hinge on an
    edge of the part's box or a slide along one of its axes that explains the video clearly
-   better replaces it.
+   better replaces it;
+9. when the tracks cannot find the moving part (steps 1 and 4 refuse), the frames'
+   appearance is searched for it over the mesh's rigid units (``stage1.part_search``).
 """
 
 from __future__ import annotations
@@ -228,6 +230,46 @@ def _check_appearance(g, labels, mesh, scene: Scene, obs, moved, joint, data, c)
     return search_states(data, alt, moved), evidence
 
 
+def _from_appearance(scene: Scene, obs, g, mesh, c, timings: dict, refusal: str,
+                     stats: dict) -> Stage1Result:
+    """docs/stage1.md step 10 (``stage1.part_search``): the tracks cannot find the moving
+    part (``refusal`` says why); the frames' appearance may. Raises ArticulationError with
+    ``refusal`` and what the appearance showed when it does not."""
+    from arthoi.stage1.part_search import search_part
+
+    if not c.appearance_search:
+        raise ArticulationError(refusal)
+    t0 = time.perf_counter()
+    found = search_part(g, mesh, scene.camera, obs.frames, obs.human_masks, obs.object_alpha,
+                        obs.object_depth, c)
+    timings["appearance_search"] = time.perf_counter() - t0
+    if found is None:
+        raise ArticulationError(f"{refusal}; the frames' appearance gives no part to try "
+                                "(no mesh in pieces, or no change from frame 0)")
+    labels, joint, moved, ev = found
+    if not ev["explained"] >= c.appearance_min_explained:
+        raise ArticulationError(
+            f"{refusal}; nor does the frames' appearance show a part moving (the best of "
+            f"{len(ev['hypotheses'])} mesh parts explains {ev['explained']:.3f} of the change, "
+            f"at least {c.appearance_min_explained} needed)")
+    reason = refusal.split(": ", 1)[-1]
+    evidence = {"type": joint.type, "whole_object_moves": False, "appearance_search": ev,
+                "max_rotation_deg": float(np.degrees(np.abs(joint.states).max()))
+                if joint.type == "revolute" else 0.0,
+                "max_travel_m": float(np.abs(joint.states).max())
+                if joint.type == "prismatic" else 0.0,
+                "reason": f"the tracks could not find the moving part ({reason}); in the "
+                          f"frames' appearance a {joint.type} joint of a mesh part explains "
+                          f"{ev['explained']:.3f} of the change from frame 0"}
+    T = len(obs.frames)
+    motion = FrameMotion(np.zeros((T, 6)), joint.poses, [])
+    stats = {**stats, "moving_gaussians": int(labels.sum()), "gaussians": len(g),
+             "moved_frames": int(moved.sum())}
+    log.info("stage I: %s from the appearance (%.1f s)", joint.type,
+             timings["appearance_search"])
+    return Stage1Result(labels, np.full(len(g), 0.5), joint, motion, evidence, stats, timings)
+
+
 def reconstruct_object(scene: Scene, obs, config: Config | None = None) -> Stage1Result:
     """Run Stage I on a scene's observations (see the module docstring).
 
@@ -263,10 +305,12 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     n_dyn, n_obj = int(classes.dynamic.sum()), len(classes.object_ids)
     if n_dyn < c.min_dynamic_tracks:
         biggest = float(classes.displacement.max()) if n_obj else 0.0
-        raise ArticulationError(
+        return _from_appearance(
+            scene, obs, g, _load_mesh(scene), c, timings,
             f"{scene.video}: the video shows no motion of the object: {n_dyn} of {n_obj} "
             f"object tracks moved more than tau_f = {classes.threshold_px:.1f} px (largest "
-            f"displacement {biggest:.1f} px; at least {c.min_dynamic_tracks} needed)")
+            f"displacement {biggest:.1f} px; at least {c.min_dynamic_tracks} needed)",
+            {"object_tracks": n_obj, "dynamic_tracks": n_dyn})
     whole = whole_object_moves(tracks, classes, obs.object_mask, c)
     moved = moved_frames(tracks, classes, c)
     lap("classify")
@@ -342,11 +386,12 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     # The tracks that move must be on the part the labels say moves.
     on_part = _share_on_labels(g.means, labels, track_x) if len(track_x) else float(labels.any())
     if not labels.any() or on_part < c.min_tracks_on_part:
-        raise ArticulationError(
+        return _from_appearance(
+            scene, obs, g, mesh, c, timings,
             f"{scene.video}: {n_dyn} object tracks move, but the Gaussians attributed to the "
             f"moving part ({int(labels.sum())}) hold {on_part:.0%} of them (at least "
             f"{c.min_tracks_on_part:.0%} needed): the tracks' motion and the part masks "
-            f"disagree")
+            f"disagree", {"object_tracks": n_obj, "dynamic_tracks": n_dyn})
     n_later = 0
     if first_poses is not None and c.later_tracks:
         later, later_x = later_part_tracks(tracks, g, cam, labels, first_poses, dyn, c)
@@ -387,6 +432,14 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
             joint, evidence["appearance"] = _check_appearance(
                 g, labels, mesh, scene, obs, moved, joint, data, c)
             lap("appearance_check")
+        if c.relabel_pieces and joint.type != "free" and moved.any():
+            from arthoi.stage1.part_search import mesh_parts, relabel_pieces
+
+            pieces = mesh_parts(g.means, mesh, c.search_touch_m, c.search_glue)
+            if pieces is not None:
+                labels, evidence["pieces"] = relabel_pieces(
+                    g, pieces, labels, joint, moved, cam, obs.frames, hm, obs.object_mask, c)
+                lap("relabel_pieces")
     stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),
              "unexplained_tracks": n_outliers, "tracks_on_part": on_part,
              "later_tracks": n_later,

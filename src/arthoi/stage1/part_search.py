@@ -1,0 +1,301 @@
+"""Stage I, step 10 (docs/stage1.md): the moving part and its joint found from the frames'
+appearance alone, when the tracks cannot say which part moves.
+
+Few tracks reach a part that is small in the image, seen edge-on or hidden by the person
+(the generated laptop_0 has 29 object tracks, microwave_1 44), and a part that moves a few
+pixels stays under tau_f; the frames still show it. The object's mesh says what can move
+together: its pieces. Each piece frame 0 shows well (``search_min_seen`` Gaussians on its
+visible surface) is a hypothesis for the moving part, with the pieces that belong to it: a
+piece frame 0 hardly shows, or much smaller than the hypothesis (a handle; a drawer's box
+behind its front), that touches it (within ``search_touch_m``) and touches nothing else
+(the body, the other pieces frame 0 shows well). Each hypothesis gets the hinges on its
+box's edges and the slides along its box's axes (step 9's candidates); the hypothesis and
+joint whose best states explain the frames most (step 9's masked local NCC) win, and a
+well-shown piece that touches the winner joins it when moving it too explains more (a
+washing machine's glass in its ring). The answer stands when it explains enough.
+
+Without tracks the moved frames come from the video too: the first frame whose object pixels
+(off the person) differ from frame 0's by ``search_onset`` of the clip's largest difference
+starts the motion; the frames before it give the background.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from arthoi.config import Stage1Config
+from arthoi.stage1.appearance import (Scorer, appearance_data, candidate_evidence,
+                                      candidate_joints, check_frames, frame_costs_at,
+                                      static_layer)
+from arthoi.stage1.joint import Joint, _signed, with_states
+from arthoi.stage1.labels import _depth_test, mesh_pieces, piece_ids
+
+
+@dataclass
+class Pieces:
+    """The mesh's rigid units (:func:`mesh_parts`): ``of`` [N] each Gaussian's unit;
+    ``gaps`` [P, P] metres between units' surfaces (0 on the diagonal); ``sizes`` [P]
+    Gaussians per unit."""
+
+    of: np.ndarray
+    gaps: np.ndarray
+    sizes: np.ndarray
+
+
+def piece_contacts(mesh, face_piece: np.ndarray, touch_m: float, samples: int = 2000
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Between each two pieces: ``gaps`` [P, P] metres, the smallest distance between their
+    surfaces, and ``contact`` [P, P], the larger of the two shares of a piece's surface
+    within ``touch_m`` of the other's (exact distances to the triangles from ``samples``
+    surface points and the vertices)."""
+    import igl
+
+    P = int(face_piece.max()) + 1
+    subs = [mesh.submesh([np.nonzero(face_piece == k)[0]], append=True) for k in range(P)]
+    pts = [m.sample(samples, seed=k) for k, m in enumerate(subs)]
+    gaps, share = np.zeros((P, P)), np.zeros((P, P))
+    for i in range(P):
+        x = np.ascontiguousarray(np.concatenate([pts[i], subs[i].vertices]), np.float64)
+        for j in range(P):
+            if i != j:
+                d, _, _ = igl.point_mesh_squared_distance(
+                    x, np.ascontiguousarray(subs[j].vertices, np.float64),
+                    np.ascontiguousarray(subs[j].faces, np.int64))
+                d = np.sqrt(np.maximum(d, 0.0))
+                gaps[i, j] = d.min()
+                share[i, j] = float((d[:samples] <= touch_m).mean())
+    return np.minimum(gaps, gaps.T), np.maximum(share, share.T)
+
+
+def mesh_parts(means: np.ndarray, mesh, touch_m: float, glue: float) -> Pieces | None:
+    """The rigid units of ``mesh``: its pieces, glued where one lies on the other over at
+    least ``glue`` of its surface (a screen on its lid, a knob on its front; a door meets
+    its carcass along an edge, a few percent), and each Gaussian of ``means`` [N, 3] (world,
+    initial state) in its nearest piece's unit. None when the mesh is missing or in one
+    piece."""
+    from scipy.sparse.csgraph import connected_components
+
+    face_piece = mesh_pieces(mesh)
+    if face_piece is None:
+        return None
+    gaps, contact = piece_contacts(mesh, face_piece, touch_m)
+    n, unit = connected_components(contact >= glue, directed=False)
+    ugaps = np.zeros((n, n))
+    for a in range(n):
+        for b in range(n):
+            if a != b:
+                ugaps[a, b] = gaps[np.ix_(unit == a, unit == b)].min()
+    of = unit[piece_ids(means, mesh)]
+    return Pieces(of, ugaps, np.bincount(of, minlength=n))
+
+
+def belonging(pieces: Pieces, seed: int, shown: np.ndarray, touch_m: float,
+              small: float = 0.25) -> np.ndarray:
+    """[P] bool: the seed piece and the pieces that belong to it — each hardly shown
+    (``shown`` [P] False) or under ``small`` of the seed's size, touching the set (within
+    ``touch_m``, through others that belong) and touching no piece outside it that is
+    shown and not small (the body)."""
+    sizes, gaps = pieces.sizes, pieces.gaps
+    P = len(sizes)
+    loose = (~shown) | (sizes <= small * sizes[seed])
+    loose[seed] = False
+    anchored = ~loose
+    anchored[seed] = False
+    moving = np.zeros(P, bool)
+    moving[seed] = True
+    grew = True
+    while grew:
+        grew = False
+        for p in np.nonzero(loose & ~moving)[0]:
+            near_moving = gaps[p, moving].min() <= touch_m
+            near_anchor = anchored.any() and gaps[p, anchored].min() <= touch_m
+            if near_moving and not near_anchor:
+                moving[p] = grew = True
+    return moving
+
+
+def frame_change(frames: np.ndarray, human_masks: np.ndarray, pixels: np.ndarray,
+                 window: int = 7, min_std: float = 3.0, person_margin_px: int = 3
+                 ) -> np.ndarray:
+    """[T, M] how much frame t differs from frame 0 at each pixel of ``pixels`` [M, 2]
+    (x, y): 1 - local NCC of the grey images over window x window neighbourhoods; NaN where
+    the person (grown by ``person_margin_px``) covers it in either frame or frame 0 has no
+    texture there (local std under ``min_std`` grey levels)."""
+    import cv2
+
+    T, H, W = frames.shape[:3]
+    k = np.ones((2 * person_margin_px + 1,) * 2, np.uint8)
+    c = np.clip(np.round(pixels).astype(int), 0, [W - 1, H - 1])
+    grey = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32) for f in frames]
+    box = lambda v: cv2.blur(v, (window, window))  # noqa: E731
+    m0 = box(grey[0])
+    v0 = np.maximum(box(grey[0] ** 2) - m0 ** 2, 0)
+    person0 = cv2.dilate(human_masks[0].astype(np.uint8), k) > 0
+    out = np.full((T, len(c)), np.nan)
+    for t in range(T):
+        mt = box(grey[t])
+        vt = np.maximum(box(grey[t] ** 2) - mt ** 2, 0)
+        ncc = (box(grey[0] * grey[t]) - m0 * mt) / np.sqrt(v0 * vt + 1e-2)
+        bad = person0 | (cv2.dilate(human_masks[t].astype(np.uint8), k) > 0) \
+            | (np.sqrt(v0) < min_std)
+        d = np.where(bad, np.nan, 1.0 - ncc)
+        out[t] = d[c[:, 1], c[:, 0]]
+    return out
+
+
+def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
+                object_alpha: np.ndarray, object_depth: np.ndarray, config: Stage1Config
+                ) -> tuple[np.ndarray, Joint, np.ndarray, dict] | None:
+    """Find the moving part and its joint from the frames' appearance (module docstring).
+
+    Args:
+        g: the object's Gaussians (initial state, world frame). mesh: its trimesh or None.
+        frames: [T, H, W, 3] uint8. human_masks: [T, H, W] bool. object_alpha, object_depth:
+            [H, W] the object rendered in frame 0 (alpha; expected depth, inf off it).
+    Returns:
+        (labels [N] bool, joint with its states on every frame, moved [T] bool, evidence),
+        or None with no hypothesis to try. The caller judges the answer
+        (``evidence["explained"]`` against ``appearance_min_explained``).
+    """
+    c = config
+    pieces = mesh_parts(g.means, mesh, c.search_touch_m, c.search_glue)
+    if pieces is None:
+        return None
+    P = len(pieces.sizes)
+    uv, on, _ = _depth_test(camera, g.means, object_depth, c.visibility_tolerance_m)
+    seen = np.bincount(pieces.of[on], minlength=P)
+    shown = seen >= max(c.search_min_seen, 1)
+    # Each sampled pixel of the object's frame-0 surface: its change from frame 0, for the
+    # motion's onset and the hypotheses' order.
+    vis = np.nonzero(on)[0]
+    sample = vis[::max(len(vis) // 4000, 1)]
+    change = frame_change(frames, human_masks, uv[sample])
+    finite = np.isfinite(change)
+    per_frame = np.where(finite.any(1), np.nansum(change, 1) / np.maximum(finite.sum(1), 1),
+                         0.0)
+    per_frame[0] = 0.0
+    T = len(frames)
+    if not per_frame.max() > 0:
+        return None
+    onset = int(np.argmax(per_frame >= c.search_onset * per_frame.max()))
+    moved = np.arange(T) >= max(onset, 1)
+    late = change[moved]
+    piece_change = {}
+    for k in np.nonzero(shown)[0]:
+        v = late[:, pieces.of[sample] == k]
+        if np.isfinite(v).any():
+            piece_change[int(k)] = float(np.nanmean(v))
+    order = sorted(piece_change, key=lambda k: -piece_change[k])[:c.search_parts]
+    if not order:
+        return None
+    object_mask = object_alpha > 0.5
+    chk = check_frames(moved, c.appearance_frames)
+
+    def scorer_for(member: np.ndarray) -> Scorer:
+        labels = member[pieces.of]
+        return Scorer(*[appearance_data(g, labels, camera, frames, human_masks, object_mask,
+                                        moved, c, scale) for scale in (0.5, 1.0)], chk)
+
+    results = []
+    for k in order:
+        member = belonging(pieces, k, shown, c.search_touch_m)
+        scorer = scorer_for(member)
+        _, final = scorer.rank(candidate_joints(g.means, g.means[pieces.of == k], T))
+        results.append((final[0][0] if final else 0.0, k, member, scorer, final))
+    results.sort(key=lambda r: -r[0])
+    gain, seed, member, scorer, final = results[0]
+    if not final:
+        return None
+    win = final[0][1]
+    at_checked = np.zeros(T)
+    at_checked[chk] = final[0][2]
+    labels, relabelled = member[pieces.of], {"changed": []}
+    if c.relabel_pieces:
+        labels, relabelled = relabel_pieces(g, pieces, labels, with_states(win, at_checked),
+                                            moved, camera, frames, human_masks, object_mask,
+                                            c)
+    if relabelled["changed"]:
+        scorer = scorer_for(np.array([labels[pieces.of == k].mean() > 0.5
+                                      for k in range(P)]))
+        gain = float((scorer.rest[id(scorer.fine)]
+                      - frame_costs_at(scorer.fine, scorer.layers[id(scorer.fine)],
+                                       with_states(win, at_checked), chk)).mean())
+    joint = scorer.chained(win, moved)
+    axis, st = _signed(joint.axis, joint.states)
+    joint = with_states(Joint(joint.type, axis, joint.pivot, st, joint.poses), st)
+    evidence = {
+        "explained": gain, "onset_frame": onset, "frames": chk.tolist(),
+        "rest_appearance_loss": float(scorer.rest[id(scorer.fine)].mean()),
+        "pieces": relabelled,
+        "hypotheses": [{"piece": int(k), "gaussians": int(pieces.sizes[m].sum()),
+                        "seen": int(seen[k]), "change": piece_change[k], "explained": gn,
+                        "candidates": candidate_evidence(fn)}
+                       for gn, k, m, _, fn in results],
+        "runner_up_explained": results[1][0] if len(results) > 1 else None}
+    return labels, joint, moved, evidence
+
+
+def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: np.ndarray,
+                   camera, frames: np.ndarray, human_masks: np.ndarray,
+                   object_mask: np.ndarray, config: Stage1Config
+                   ) -> tuple[np.ndarray, dict]:
+    """Each mesh piece wholly moving or static, as the frames prefer with ``joint`` at its
+    states (world frame).
+
+    A piece that frame 0 or the checked moved frames show (``search_min_seen`` Gaussians on
+    the visible surface, off the person, the part at the joint's state) is flipped when
+    that lowers the appearance loss (1 - masked local NCC, as step 9) over the checked
+    frames; the others take their Gaussians' majority. Pieces are tried most seen first,
+    each against the labels so far. labels [N] bool; moved [T] bool. Returns (labels,
+    evidence: the pieces flipped and the loss before and after)."""
+    from arthoi.perception.object_view import render_object
+
+    c = config
+    P = len(pieces.sizes)
+    member = np.array([labels[pieces.of == k].mean() > 0.5 if (pieces.of == k).any()
+                       else False for k in range(P)])
+    chk = check_frames(moved, c.appearance_frames)
+    if len(chk) == 0:
+        return member[pieces.of], {"changed": [], "tried": []}
+    ts = np.r_[0, chk]
+    view = render_object(g, camera, member[pieces.of], joint.poses[ts],
+                         scale_factor=c.depth_scale_factor)
+    seen = np.zeros(P)
+    lab = member[pieces.of]
+    for i, t in enumerate(ts):
+        P_t = joint.poses[t]
+        x = np.where(lab[:, None], g.means @ P_t[:3, :3].T + P_t[:3, 3], g.means)
+        uv, on, _ = _depth_test(camera, x, view.depth[i], c.visibility_tolerance_m)
+        H, W = object_mask.shape
+        px = np.clip(np.round(uv).astype(int), 0, [W - 1, H - 1])
+        on &= ~human_masks[t][px[:, 1], px[:, 0]]
+        seen += np.bincount(pieces.of[on], minlength=P)
+
+    def loss(mem):
+        d = appearance_data(g, mem[pieces.of], camera, frames, human_masks, object_mask,
+                            moved, c, 1.0)
+        return float(frame_costs_at(d, static_layer(d, c.appearance_blur), joint, chk).mean())
+
+    current = loss(member)
+    before, changed, trials = current, [], []
+    tried = [k for k in np.argsort(-seen) if seen[k] >= max(c.search_min_seen, 1)]
+    for k in tried:
+        flip = member.copy()
+        flip[k] = ~flip[k]
+        if not flip.any():
+            continue
+        v = loss(flip)
+        trial = {"unit": int(k), "seen": int(seen[k]), "moving": bool(flip[k]),
+                 "gain": current - v}
+        if v < current - c.relabel_min_gain:
+            member, current = flip, v
+            changed.append(trial)
+        trials.append(trial)
+    return member[pieces.of], {"changed": changed, "tried": trials,
+                               "loss_before": before, "loss_after": current}
+
+
+__all__ = ["Pieces", "belonging", "frame_change", "mesh_parts", "piece_contacts", "relabel_pieces",
+           "search_part"]
