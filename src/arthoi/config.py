@@ -738,8 +738,9 @@ class Stage1Config:
     relabel_pieces: bool = True
     """After the joint is found, make each mesh piece wholly moving or static as the frames
     prefer at the joint's states (``part_search.relabel_pieces``)..."""
-    relabel_min_gain: float = 1e-4
-    """...flipping a piece when that lowers the appearance loss by more than this."""
+    relabel_min_gain: float = 0.001
+    """...flipping a piece when that lowers the appearance loss by more than this (a piece
+    the frames hardly show moves it by ~1e-4 either way)."""
     search_onset: float = 0.25
     """The motion starts at the first frame whose object pixels differ from frame 0's by
     this fraction of the clip's largest difference."""

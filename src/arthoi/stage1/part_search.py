@@ -91,6 +91,15 @@ def mesh_parts(means: np.ndarray, mesh, touch_m: float, glue: float) -> Pieces |
     return Pieces(of, ugaps, np.bincount(of, minlength=n))
 
 
+def supporting_unit(means: np.ndarray, pieces: Pieces, band_m: float = 0.01) -> int:
+    """The unit the object stands on: most Gaussians within ``band_m`` of the object's
+    lowest point (world z up). It stays: a laptop's lid closing on its base is also the base
+    turning under a lid held still, and only the table says which."""
+    z = means[:, 2]
+    low = z <= z.min() + band_m
+    return int(np.argmax(np.bincount(pieces.of[low], minlength=len(pieces.sizes))))
+
+
 def belonging(pieces: Pieces, seed: int, shown: np.ndarray, touch_m: float,
               small: float = 0.25) -> np.ndarray:
     """[P] bool: the seed piece and the pieces that belong to it — each hardly shown
@@ -182,10 +191,11 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
     onset = int(np.argmax(per_frame >= c.search_onset * per_frame.max()))
     moved = np.arange(T) >= max(onset, 1)
     late = change[moved]
+    support = supporting_unit(g.means, pieces)
     piece_change = {}
     for k in np.nonzero(shown)[0]:
         v = late[:, pieces.of[sample] == k]
-        if np.isfinite(v).any():
+        if k != support and np.isfinite(v).any():
             piece_change[int(k)] = float(np.nanmean(v))
     order = sorted(piece_change, key=lambda k: -piece_change[k])[:c.search_parts]
     if not order:
@@ -247,7 +257,8 @@ def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: n
     A piece that frame 0 or the checked moved frames show (``search_min_seen`` Gaussians on
     the visible surface, off the person, the part at the joint's state) is flipped when
     that lowers the appearance loss (1 - masked local NCC, as step 9) over the checked
-    frames; the others take their Gaussians' majority. Pieces are tried most seen first,
+    frames; the others take their Gaussians' majority, and the unit the object stands on
+    (:func:`supporting_unit`) is static. Pieces are tried most seen first,
     each against the labels so far. labels [N] bool; moved [T] bool. Returns (labels,
     evidence: the pieces flipped and the loss before and after)."""
     from arthoi.perception.object_view import render_object
@@ -280,7 +291,10 @@ def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: n
 
     current = loss(member)
     before, changed, trials = current, [], []
-    tried = [k for k in np.argsort(-seen) if seen[k] >= max(c.search_min_seen, 1)]
+    support = supporting_unit(g.means, pieces)
+    member[support] = False
+    tried = [k for k in np.argsort(-seen)
+             if seen[k] >= max(c.search_min_seen, 1) and k != support]
     for k in tried:
         flip = member.copy()
         flip[k] = ~flip[k]
@@ -297,5 +311,5 @@ def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: n
                                "loss_before": before, "loss_after": current}
 
 
-__all__ = ["Pieces", "belonging", "frame_change", "mesh_parts", "piece_contacts", "relabel_pieces",
-           "search_part"]
+__all__ = ["Pieces", "belonging", "frame_change", "mesh_parts", "piece_contacts",
+           "relabel_pieces", "search_part", "supporting_unit"]
