@@ -1030,3 +1030,25 @@ def test_mesh_parts_glue_a_screen_to_its_lid_not_the_lid_to_its_base():
     assert len(parts.sizes) == 2
     assert parts.of[1] == parts.of[2] != parts.of[0]
     assert parts.gaps[0, 1] < 1e-3
+
+
+def test_track_fit_recovers_a_slide_from_a_few_tracks():
+    """Four points of a drawer sliding 0.2 m: the slide along its axis reprojects their
+    tracks to noise and recovers the travel per frame; a hinge does not; frames where no
+    track moved have no state."""
+    from arthoi.stage1.part_search import track_fit
+
+    g, labels, cam, x, px, poses, s = _door_tracks("prismatic", T=8)
+    x, px = x[:4], px[:, :4]
+    vis = np.ones(px.shape[:2], bool)
+    vis[3] = False
+    slide = Joint("prismatic", np.array([0, 1.0, 0]), np.zeros(3), np.zeros(8),
+                  np.repeat(np.eye(4)[None], 8, 0))
+    hinge = Joint("revolute", np.array([0, 0, 1.0]), np.array([-0.25, 0, 0]), np.zeros(8),
+                  np.repeat(np.eye(4)[None], 8, 0))
+    f = track_fit(slide, cam, x, px, vis, 0.5)
+    assert f.error_px < 0.5 and f.static_px > 2.0
+    ok = np.isfinite(f.states)
+    assert not ok[0] and not ok[3] and ok[-3:].all()
+    np.testing.assert_allclose(f.states[ok], s[ok], atol=0.01)
+    assert track_fit(hinge, cam, x, px, vis, np.radians(120)).error_px > 2 * f.error_px

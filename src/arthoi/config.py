@@ -741,6 +741,15 @@ class Stage1Config:
     relabel_min_gain: float = 0.001
     """...flipping a piece when that lowers the appearance loss by more than this (a piece
     the frames hardly show moves it by ~1e-4 either way)."""
+    search_min_tracks: int = 3
+    """A unit holding this many of the tracks that moved (too few to go on with) is tried
+    first..."""
+    search_track_px: float = 2.0
+    """...and where the frames alone explain too little, its candidate joint that reprojects
+    those tracks within this median error (px)..."""
+    search_track_ratio: float = 0.3
+    """...and within this fraction of what staying put leaves (their median distance from
+    the frame-0 pixel) answers."""
     search_onset: float = 0.25
     """The motion starts at the first frame whose object pixels differ from frame 0's by
     this fraction of the clip's largest difference."""
@@ -801,6 +810,10 @@ class Stage1Config:
                      "appearance_same_pivot_m"):
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage1.{name} must be > 0, got {getattr(self, name)}")
+        if self.search_min_tracks < 1 or not self.search_track_px > 0 \
+                or not 0 < self.search_track_ratio < 1:
+            raise ArthoiError("stage1.search_min_tracks must be >= 1, search_track_px > 0 "
+                              "and search_track_ratio in (0, 1)")
         if self.search_touch_m < 0 or self.search_min_seen < 0 or self.relabel_min_gain < 0:
             raise ArthoiError("stage1.search_touch_m, search_min_seen and relabel_min_gain "
                               "must be >= 0")

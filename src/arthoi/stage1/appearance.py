@@ -167,6 +167,17 @@ def appearance_data(g, labels: np.ndarray, camera, frames: np.ndarray,
                    mask_frames=np.zeros(T, bool))
 
 
+def relabelled(data: MotionData, g, labels: np.ndarray) -> MotionData:
+    """``data`` (an :func:`appearance_data`) with other part labels [N]: the crop, frames,
+    background and colour fit do not depend on them (the fit is made at rest)."""
+    import dataclasses
+
+    from arthoi.stage1.motion import _subset
+
+    labels = np.asarray(labels, bool)
+    return dataclasses.replace(data, static=_subset(g, ~labels), moving=_subset(g, labels))
+
+
 def _object_axes(all_means: np.ndarray) -> np.ndarray:
     """[3, 3] columns: the object's footprint sides (min-area rectangle of its points seen
     from above) and the vertical (world z up)."""
@@ -453,5 +464,6 @@ def frame_costs_at(data: MotionData, layers: Layers, joint: Joint,
                      for t in frames])
 
 
-__all__ = ["Layers", "appearance_data", "appearance_losses", "best_states", "candidate_joints",
-           "chain_states", "check_joint", "local_ncc", "part_box_points", "static_layer"]
+__all__ = ["Layers", "Scorer", "appearance_data", "appearance_losses", "best_states",
+           "candidate_joints", "chain_states", "check_joint", "local_ncc", "part_box_points",
+           "relabelled", "static_layer"]

@@ -1,5 +1,6 @@
-"""Stage I, step 10 (docs/stage1.md): the moving part and its joint found from the frames'
-appearance alone, when the tracks cannot say which part moves.
+"""Stage I, steps 10 and 11 (docs/stage1.md): the mesh's rigid units relabelled by the
+frames' appearance, and the moving part and its joint found from the appearance alone when
+the tracks cannot say which part moves.
 
 Few tracks reach a part that is small in the image, seen edge-on or hidden by the person
 (the generated laptop_0 has 29 object tracks, microwave_1 44), and a part that moves a few
@@ -28,7 +29,7 @@ import numpy as np
 from arthoi.config import Stage1Config
 from arthoi.stage1.appearance import (Scorer, appearance_data, candidate_evidence,
                                       candidate_joints, check_frames, frame_costs_at,
-                                      static_layer)
+                                      relabelled, static_layer)
 from arthoi.stage1.joint import Joint, _signed, with_states
 from arthoi.stage1.labels import _depth_test, mesh_pieces, piece_ids
 
@@ -154,8 +155,51 @@ def frame_change(frames: np.ndarray, human_masks: np.ndarray, pixels: np.ndarray
     return out
 
 
+@dataclass
+class TrackFit:
+    """How a joint explains a few tracks: ``states`` [T] per frame the state that reprojects
+    them best (NaN where no track has moved from its frame-0 pixel), ``error_px`` the median
+    reprojection error over those observations, ``static_px`` their median distance from
+    the frame-0 pixel (what staying put would leave)."""
+
+    states: np.ndarray
+    error_px: float
+    static_px: float
+
+
+def track_fit(joint: Joint, camera, points: np.ndarray, pixels: np.ndarray,
+              visible: np.ndarray, span: float, min_shift_px: float = 2.0,
+              steps: int = 241) -> TrackFit:
+    """The states along ``joint`` (world frame) that best reproject the track points
+    ``points`` [M, 3] (frame 0) onto their pixels [T, M, 2] where visible [T, M] and moved
+    at least ``min_shift_px``: each such frame's best of ``steps`` states over +-``span``
+    (mean error over its tracks)."""
+    from arthoi.stage1.appearance import _matrices
+
+    grid = np.linspace(-span, span, steps)
+    P = _matrices(joint, grid).double().numpy()
+    moved = np.einsum("kij,mj->kmi", P[:, :3, :3], points) + P[:, None, :3, 3]
+    uv = camera.project(moved)[0]  # [K, M, 2]
+    shift = np.linalg.norm(pixels - camera.project(points)[0][None], axis=-1)
+    info = np.asarray(visible, bool) & (shift >= min_shift_px)
+    info[0] = False
+    states = np.full(len(pixels), np.nan)
+    errs, static = [], []
+    for t in np.nonzero(info.any(1))[0]:
+        e = np.linalg.norm(uv[:, info[t]] - pixels[t, info[t]][None], axis=-1)
+        k = int(e.mean(1).argmin())
+        states[t] = grid[k]
+        errs.append(e[k])
+        static.append(shift[t, info[t]])
+    if not errs:
+        return TrackFit(states, float("inf"), 0.0)
+    return TrackFit(states, float(np.median(np.concatenate(errs))),
+                    float(np.median(np.concatenate(static))))
+
+
 def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
-                object_alpha: np.ndarray, object_depth: np.ndarray, config: Stage1Config
+                object_alpha: np.ndarray, object_depth: np.ndarray, config: Stage1Config,
+                tracks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
                 ) -> tuple[np.ndarray, Joint, np.ndarray, dict] | None:
     """Find the moving part and its joint from the frames' appearance (module docstring).
 
@@ -163,10 +207,16 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
         g: the object's Gaussians (initial state, world frame). mesh: its trimesh or None.
         frames: [T, H, W, 3] uint8. human_masks: [T, H, W] bool. object_alpha, object_depth:
             [H, W] the object rendered in frame 0 (alpha; expected depth, inf off it).
+        tracks: the few tracks that did move (points [M, 3] world at frame 0, pixels
+            [T, M, 2], visible [T, M]), or None. A unit holding ``search_min_tracks`` of them
+            is tried first, and when the frames alone explain too little, the candidate that
+            reprojects them within ``search_track_px`` (and ``search_track_ratio`` of what
+            staying put leaves) answers, its states from them where they moved (linear
+            between, held after the last).
     Returns:
         (labels [N] bool, joint with its states on every frame, moved [T] bool, evidence),
-        or None with no hypothesis to try. The caller judges the answer
-        (``evidence["explained"]`` against ``appearance_min_explained``).
+        or None with no hypothesis to try. ``evidence["accepted_by"]`` is "appearance",
+        "tracks", or None where neither explains enough (the caller refuses).
     """
     c = config
     pieces = mesh_parts(g.means, mesh, c.search_touch_m, c.search_glue)
@@ -197,49 +247,95 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
         v = late[:, pieces.of[sample] == k]
         if k != support and np.isfinite(v).any():
             piece_change[int(k)] = float(np.nanmean(v))
-    order = sorted(piece_change, key=lambda k: -piece_change[k])[:c.search_parts]
+    held = np.zeros(P, int)
+    if tracks is not None and len(tracks[0]):
+        from scipy.spatial import cKDTree
+
+        _, nn = cKDTree(g.means).query(tracks[0])
+        held = np.bincount(pieces.of[nn], minlength=P)
+    tracked = lambda k: held[k] >= c.search_min_tracks  # noqa: E731
+    order = sorted(piece_change, key=lambda k: (not tracked(k), -piece_change[k])
+                   )[:c.search_parts]
     if not order:
         return None
     object_mask = object_alpha > 0.5
     chk = check_frames(moved, c.appearance_frames)
 
-    def scorer_for(member: np.ndarray) -> Scorer:
-        labels = member[pieces.of]
-        return Scorer(*[appearance_data(g, labels, camera, frames, human_masks, object_mask,
-                                        moved, c, scale) for scale in (0.5, 1.0)], chk)
+    base = [appearance_data(g, np.zeros(len(g), bool), camera, frames, human_masks,
+                            object_mask, moved, c, scale) for scale in (0.5, 1.0)]
 
-    results = []
+    def scorer_for(member: np.ndarray) -> Scorer:
+        return Scorer(*[relabelled(d, g, member[pieces.of]) for d in base], chk)
+
+    results, fits = [], []
     for k in order:
         member = belonging(pieces, k, shown, c.search_touch_m)
         scorer = scorer_for(member)
-        _, final = scorer.rank(candidate_joints(g.means, g.means[pieces.of == k], T))
+        cands = candidate_joints(g.means, g.means[pieces.of == k], T)
+        _, final = scorer.rank(cands)
         results.append((final[0][0] if final else 0.0, k, member, scorer, final))
+        if tracked(k):
+            on_k = pieces.of[nn] == k
+            for j in cands:
+                f = track_fit(j, camera, tracks[0][on_k], tracks[1][:, on_k],
+                              tracks[2][:, on_k], scorer.span(j))
+                fits.append((f.error_px, f, j, len(results) - 1))
     results.sort(key=lambda r: -r[0])
-    gain, seed, member, scorer, final = results[0]
-    if not final:
+    fits.sort(key=lambda x: x[0])
+    accepted_by = None
+    pinned = None
+    pick = results[0]
+    if pick[4] and pick[0] >= c.appearance_min_explained:
+        accepted_by = "appearance"
+        win, at_checked_states = pick[4][0][1], pick[4][0][2]
+    elif fits and fits[0][0] <= c.search_track_px \
+            and fits[0][0] <= c.search_track_ratio * fits[0][1].static_px:
+        accepted_by = "tracks"
+        _, f, win, i = fits[0]
+        pick = next(r for r in results if r[1] == order[i])
+        pinned = {int(t): float(v) for t, v in enumerate(f.states) if np.isfinite(v)}
+        ts = np.array([0] + sorted(pinned))
+        at_checked_states = np.interp(chk, ts, [0.0] + [pinned[t] for t in ts[1:]])
+    elif pick[4]:
+        win, at_checked_states = pick[4][0][1], pick[4][0][2]
+    else:
         return None
-    win = final[0][1]
+    gain, seed, member, scorer, final = pick
     at_checked = np.zeros(T)
-    at_checked[chk] = final[0][2]
+    at_checked[chk] = at_checked_states
     labels, relabelled = member[pieces.of], {"changed": []}
     if c.relabel_pieces:
         labels, relabelled = relabel_pieces(g, pieces, labels, with_states(win, at_checked),
                                             moved, camera, frames, human_masks, object_mask,
-                                            c)
+                                            c, base[1])
     if relabelled["changed"]:
         scorer = scorer_for(np.array([labels[pieces.of == k].mean() > 0.5
                                       for k in range(P)]))
         gain = float((scorer.rest[id(scorer.fine)]
                       - frame_costs_at(scorer.fine, scorer.layers[id(scorer.fine)],
                                        with_states(win, at_checked), chk)).mean())
-    joint = scorer.chained(win, moved)
+    if pinned is None:
+        joint = scorer.chained(win, moved)
+    else:
+        # The frames explained too little to choose states; between the frames the tracks
+        # inform, the state moves linearly, and after the last it holds.
+        ts = np.array([0] + sorted(pinned))
+        vs = np.array([0.0] + [pinned[t] for t in sorted(pinned)])
+        joint = with_states(win, np.interp(np.arange(T), ts, vs))
     axis, st = _signed(joint.axis, joint.states)
     joint = with_states(Joint(joint.type, axis, joint.pivot, st, joint.poses), st)
     evidence = {
-        "explained": gain, "onset_frame": onset, "frames": chk.tolist(),
+        "accepted_by": accepted_by, "explained": gain, "onset_frame": onset,
+        "frames": chk.tolist(),
+        "tracks": ({"error_px": fits[0][0], "static_px": fits[0][1].static_px,
+                    "joint": {"type": fits[0][2].type, "axis": fits[0][2].axis.tolist(),
+                              "pivot": fits[0][2].pivot.tolist()},
+                    "on_units": {int(k): int(held[k]) for k in np.nonzero(held)[0]},
+                    "frames_with_states": len(pinned or {})} if fits else None),
         "rest_appearance_loss": float(scorer.rest[id(scorer.fine)].mean()),
         "pieces": relabelled,
-        "hypotheses": [{"piece": int(k), "gaussians": int(pieces.sizes[m].sum()),
+        "hypotheses": [{"unit": int(k), "gaussians": int(pieces.sizes[m].sum()),
+                        "tracks": int(held[k]),
                         "seen": int(seen[k]), "change": piece_change[k], "explained": gn,
                         "candidates": candidate_evidence(fn)}
                        for gn, k, m, _, fn in results],
@@ -249,7 +345,7 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
 
 def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: np.ndarray,
                    camera, frames: np.ndarray, human_masks: np.ndarray,
-                   object_mask: np.ndarray, config: Stage1Config
+                   object_mask: np.ndarray, config: Stage1Config, data=None
                    ) -> tuple[np.ndarray, dict]:
     """Each mesh piece wholly moving or static, as the frames prefer with ``joint`` at its
     states (world frame).
@@ -259,7 +355,8 @@ def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: n
     that lowers the appearance loss (1 - masked local NCC, as step 9) over the checked
     frames; the others take their Gaussians' majority, and the unit the object stands on
     (:func:`supporting_unit`) is static. Pieces are tried most seen first,
-    each against the labels so far. labels [N] bool; moved [T] bool. Returns (labels,
+    each against the labels so far. labels [N] bool; moved [T] bool; ``data``: an
+    :func:`appearance_data` of the same frames at full scale, or None. Returns (labels,
     evidence: the pieces flipped and the loss before and after)."""
     from arthoi.perception.object_view import render_object
 
@@ -284,9 +381,11 @@ def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: n
         on &= ~human_masks[t][px[:, 1], px[:, 0]]
         seen += np.bincount(pieces.of[on], minlength=P)
 
+    if data is None:
+        data = appearance_data(g, lab, camera, frames, human_masks, object_mask, moved, c)
+
     def loss(mem):
-        d = appearance_data(g, mem[pieces.of], camera, frames, human_masks, object_mask,
-                            moved, c, 1.0)
+        d = relabelled(data, g, mem[pieces.of])
         return float(frame_costs_at(d, static_layer(d, c.appearance_blur), joint, chk).mean())
 
     current = loss(member)
@@ -311,5 +410,5 @@ def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: n
                                "loss_before": before, "loss_after": current}
 
 
-__all__ = ["Pieces", "belonging", "frame_change", "mesh_parts", "piece_contacts",
-           "relabel_pieces", "search_part", "supporting_unit"]
+__all__ = ["Pieces", "TrackFit", "belonging", "frame_change", "mesh_parts", "piece_contacts",
+           "relabel_pieces", "search_part", "supporting_unit", "track_fit"]

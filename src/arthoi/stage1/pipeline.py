@@ -15,7 +15,9 @@ and the :class:`~arthoi.perception.observe.Observations`; it never reads ``gt/``
 8. the joint checked against the frames' appearance (``stage1.appearance``): a hinge on an
    edge of the part's box or a slide along one of its axes that explains the video clearly
    better replaces it;
-9. when the tracks cannot find the moving part (steps 1 and 4 refuse), the frames'
+9. the mesh's rigid units relabelled moving or static as the frames prefer at the joint's
+   states (``stage1.part_search.relabel_pieces``);
+10. when the tracks cannot find the moving part (steps 1 and 4 refuse), the frames'
    appearance is searched for it over the mesh's rigid units (``stage1.part_search``).
 """
 
@@ -231,36 +233,45 @@ def _check_appearance(g, labels, mesh, scene: Scene, obs, moved, joint, data, c)
 
 
 def _from_appearance(scene: Scene, obs, g, mesh, c, timings: dict, refusal: str,
-                     stats: dict) -> Stage1Result:
-    """docs/stage1.md step 10 (``stage1.part_search``): the tracks cannot find the moving
-    part (``refusal`` says why); the frames' appearance may. Raises ArticulationError with
-    ``refusal`` and what the appearance showed when it does not."""
+                     stats: dict, tracks=None) -> Stage1Result:
+    """docs/stage1.md step 11 (``stage1.part_search``): the tracks cannot find the moving
+    part (``refusal`` says why); the frames' appearance may, helped by the few ``tracks``
+    that moved ((points [M, 3], pixels [T, M, 2], visible [T, M]) or None). Raises
+    ArticulationError with ``refusal`` and what the appearance showed when it does not."""
     from arthoi.stage1.part_search import search_part
 
     if not c.appearance_search:
         raise ArticulationError(refusal)
     t0 = time.perf_counter()
     found = search_part(g, mesh, scene.camera, obs.frames, obs.human_masks, obs.object_alpha,
-                        obs.object_depth, c)
+                        obs.object_depth, c, tracks)
     timings["appearance_search"] = time.perf_counter() - t0
     if found is None:
         raise ArticulationError(f"{refusal}; the frames' appearance gives no part to try "
                                 "(no mesh in pieces, or no change from frame 0)")
     labels, joint, moved, ev = found
-    if not ev["explained"] >= c.appearance_min_explained:
+    if ev["accepted_by"] is None:
+        tr = ev.get("tracks")
         raise ArticulationError(
             f"{refusal}; nor does the frames' appearance show a part moving (the best of "
             f"{len(ev['hypotheses'])} mesh parts explains {ev['explained']:.3f} of the change, "
-            f"at least {c.appearance_min_explained} needed)")
+            f"at least {c.appearance_min_explained} needed"
+            + ("" if not tr else f"; the few moving tracks fit a joint of a part within "
+                                 f"{tr['error_px']:.2f} px, at most {c.search_track_px} "
+                                 f"needed") + ")")
     reason = refusal.split(": ", 1)[-1]
     evidence = {"type": joint.type, "whole_object_moves": False, "appearance_search": ev,
                 "max_rotation_deg": float(np.degrees(np.abs(joint.states).max()))
                 if joint.type == "revolute" else 0.0,
                 "max_travel_m": float(np.abs(joint.states).max())
                 if joint.type == "prismatic" else 0.0,
-                "reason": f"the tracks could not find the moving part ({reason}); in the "
-                          f"frames' appearance a {joint.type} joint of a mesh part explains "
-                          f"{ev['explained']:.3f} of the change from frame 0"}
+                "reason": f"the tracks could not find the moving part ({reason}); "
+                          + (f"in the frames' appearance a {joint.type} joint of a mesh part "
+                             f"explains {ev['explained']:.3f} of the change from frame 0"
+                             if ev["accepted_by"] == "appearance" else
+                             f"a {joint.type} joint of the mesh part holding the few moving "
+                             f"tracks reprojects them within "
+                             f"{ev['tracks']['error_px']:.2f} px")}
     T = len(obs.frames)
     motion = FrameMotion(np.zeros((T, 6)), joint.poses, [])
     stats = {**stats, "moving_gaussians": int(labels.sum()), "gaussians": len(g),
@@ -305,12 +316,17 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     n_dyn, n_obj = int(classes.dynamic.sum()), len(classes.object_ids)
     if n_dyn < c.min_dynamic_tracks:
         biggest = float(classes.displacement.max()) if n_obj else 0.0
+        moving = None
+        if n_dyn:
+            x, ok = lift_tracks(classes.dynamic_ids, tracks, g, cam, obs.object_alpha)
+            ids = classes.dynamic_ids[ok]
+            moving = (x[ok], tracks.xy[:, ids], tracks.visible[:, ids])
         return _from_appearance(
             scene, obs, g, _load_mesh(scene), c, timings,
             f"{scene.video}: the video shows no motion of the object: {n_dyn} of {n_obj} "
             f"object tracks moved more than tau_f = {classes.threshold_px:.1f} px (largest "
             f"displacement {biggest:.1f} px; at least {c.min_dynamic_tracks} needed)",
-            {"object_tracks": n_obj, "dynamic_tracks": n_dyn})
+            {"object_tracks": n_obj, "dynamic_tracks": n_dyn}, moving)
     whole = whole_object_moves(tracks, classes, obs.object_mask, c)
     moved = moved_frames(tracks, classes, c)
     lap("classify")
@@ -391,7 +407,8 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
             f"{scene.video}: {n_dyn} object tracks move, but the Gaussians attributed to the "
             f"moving part ({int(labels.sum())}) hold {on_part:.0%} of them (at least "
             f"{c.min_tracks_on_part:.0%} needed): the tracks' motion and the part masks "
-            f"disagree", {"object_tracks": n_obj, "dynamic_tracks": n_dyn})
+            f"disagree", {"object_tracks": n_obj, "dynamic_tracks": n_dyn},
+            (track_x, track_px, track_vis))
     n_later = 0
     if first_poses is not None and c.later_tracks:
         later, later_x = later_part_tracks(tracks, g, cam, labels, first_poses, dyn, c)
