@@ -303,12 +303,12 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
     gain, seed, member, scorer, final = pick
     at_checked = np.zeros(T)
     at_checked[chk] = at_checked_states
-    labels, relabelled = member[pieces.of], {"changed": []}
+    labels, relabel_ev = member[pieces.of], {"changed": []}
     if c.relabel_pieces:
-        labels, relabelled = relabel_pieces(g, pieces, labels, with_states(win, at_checked),
+        labels, relabel_ev = relabel_pieces(g, pieces, labels, with_states(win, at_checked),
                                             moved, camera, frames, human_masks, object_mask,
                                             c, base[1])
-    if relabelled["changed"]:
+    if relabel_ev["changed"]:
         scorer = scorer_for(np.array([labels[pieces.of == k].mean() > 0.5
                                       for k in range(P)]))
         gain = float((scorer.rest[id(scorer.fine)]
@@ -333,7 +333,7 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
                     "on_units": {int(k): int(held[k]) for k in np.nonzero(held)[0]},
                     "frames_with_states": len(pinned or {})} if fits else None),
         "rest_appearance_loss": float(scorer.rest[id(scorer.fine)].mean()),
-        "pieces": relabelled,
+        "pieces": relabel_ev,
         "hypotheses": [{"unit": int(k), "gaussians": int(pieces.sizes[m].sum()),
                         "tracks": int(held[k]),
                         "seen": int(seen[k]), "change": piece_change[k], "explained": gn,
