@@ -423,22 +423,23 @@ class Scorer:
         final.sort(key=lambda x: -x[0])
         return first, final
 
-    def chained(self, j: Joint, moved: np.ndarray) -> Joint:
+    def chained(self, j: Joint, moved: np.ndarray, pinned: dict | None = None) -> Joint:
         """``j`` with its states on every frame (:func:`chain_states`)."""
         return with_states(j, chain_states(self.coarse, self.fine, self.layers[id(self.coarse)],
                                            self.layers[id(self.fine)], j, moved,
-                                           self.span(j), self.config))
+                                           self.span(j), self.config, pinned))
 
 
 def chain_states(coarse: MotionData, fine: MotionData, coarse_layers: Layers,
                  fine_layers: Layers, joint: Joint, moved: np.ndarray, half: float,
-                 c: Stage1Config) -> np.ndarray:
+                 c: Stage1Config, pinned: dict | None = None) -> np.ndarray:
     """The states [T] of ``joint`` on every frame: 0 before the part moved (``moved`` [T]
     False); on the moved frames the appearance costs of ``appearance_steps`` states over
     ``half`` either side of rest (``coarse`` crop), all frames chosen together with a
     smoothness term of ``appearance_smooth`` per coarse spacing squared between neighbours
     (a frame whose part is hidden takes its neighbours' course), then each refined on the
-    ``fine`` crop within a coarse spacing."""
+    ``fine`` crop within a coarse spacing. A frame in ``pinned`` ({frame: state}, from
+    tracks) keeps that state, and the chain passes through it."""
     from arthoi.stage1.joint import _chain_minimum
 
     T = coarse.num_frames
@@ -448,12 +449,18 @@ def chain_states(coarse: MotionData, fine: MotionData, coarse_layers: Layers,
     moved[0] = False
     unary = np.where(np.isclose(grid, 0.0)[None], 0.0, 1e3).repeat(T, 0)
     ids = np.nonzero(moved)[0]
+    pinned = pinned or {}
+    cand = np.repeat(grid[None], T, 0)
     for t in ids:
-        unary[t] = frame_costs(coarse, coarse_layers, joint, int(t), grid)
-    states = grid[_chain_minimum(np.repeat(grid[None], T, 0), unary,
-                                 c.appearance_smooth / spacing ** 2)]
-    if len(ids):
-        states[ids] = best_states(fine, fine_layers, joint, ids, states[ids], spacing, 5, 2)[0]
+        if int(t) in pinned:
+            cand[t], unary[t] = pinned[int(t)], 0.0
+        else:
+            unary[t] = frame_costs(coarse, coarse_layers, joint, int(t), grid)
+    states = cand[np.arange(T), _chain_minimum(cand, unary, c.appearance_smooth / spacing ** 2)]
+    free = np.array([t for t in ids if int(t) not in pinned], np.int64)
+    if len(free):
+        states[free] = best_states(fine, fine_layers, joint, free, states[free], spacing, 5,
+                                   2)[0]
     return states
 
 

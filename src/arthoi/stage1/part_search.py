@@ -158,11 +158,13 @@ def frame_change(frames: np.ndarray, human_masks: np.ndarray, pixels: np.ndarray
 @dataclass
 class TrackFit:
     """How a joint explains a few tracks: ``states`` [T] per frame the state that reprojects
-    them best (NaN where no track has moved from its frame-0 pixel), ``error_px`` the median
-    reprojection error over those observations, ``static_px`` their median distance from
-    the frame-0 pixel (what staying put would leave)."""
+    them best (NaN where no track has moved from its frame-0 pixel) and ``frame_error_px``
+    [T] its mean error there (inf elsewhere), ``error_px`` the median reprojection error
+    over those observations, ``static_px`` their median distance from the frame-0 pixel
+    (what staying put would leave)."""
 
     states: np.ndarray
+    frame_error_px: np.ndarray
     error_px: float
     static_px: float
 
@@ -185,15 +187,16 @@ def track_fit(joint: Joint, camera, points: np.ndarray, pixels: np.ndarray,
     info[0] = False
     states = np.full(len(pixels), np.nan)
     errs, static = [], []
+    frame_err = np.full(len(pixels), np.inf)
     for t in np.nonzero(info.any(1))[0]:
         e = np.linalg.norm(uv[:, info[t]] - pixels[t, info[t]][None], axis=-1)
         k = int(e.mean(1).argmin())
-        states[t] = grid[k]
+        states[t], frame_err[t] = grid[k], float(e[k].mean())
         errs.append(e[k])
         static.append(shift[t, info[t]])
     if not errs:
-        return TrackFit(states, float("inf"), 0.0)
-    return TrackFit(states, float(np.median(np.concatenate(errs))),
+        return TrackFit(states, frame_err, float("inf"), 0.0)
+    return TrackFit(states, frame_err, float(np.median(np.concatenate(errs))),
                     float(np.median(np.concatenate(static))))
 
 
@@ -209,10 +212,13 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
             [H, W] the object rendered in frame 0 (alpha; expected depth, inf off it).
         tracks: the few tracks that did move (points [M, 3] world at frame 0, pixels
             [T, M, 2], visible [T, M]), or None. A unit holding ``search_min_tracks`` of them
-            is tried first, and when the frames alone explain too little, the candidate that
+            is tried first, and when the frames alone explain too little and it holds
+            ``min_tracks_on_part`` of them (tracks on other units moved for another
+            reason; with their say split, they say nothing), the candidate that
             reprojects them within ``search_track_px`` (and ``search_track_ratio`` of what
-            staying put leaves) answers, its states from them where they moved (linear
-            between, held after the last).
+            staying put leaves) answers, its states from them on the frames where they moved
+            and it explains them (mean error within ``search_track_px``), the appearance's
+            chain through those elsewhere.
     Returns:
         (labels [N] bool, joint with its states on every frame, moved [T] bool, evidence),
         or None with no hypothesis to try. ``evidence["accepted_by"]`` is "appearance",
@@ -274,7 +280,7 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
         cands = candidate_joints(g.means, g.means[pieces.of == k], T)
         _, final = scorer.rank(cands)
         results.append((final[0][0] if final else 0.0, k, member, scorer, final))
-        if tracked(k):
+        if tracked(k) and held[k] >= c.min_tracks_on_part * len(tracks[0]):
             on_k = pieces.of[nn] == k
             for j in cands:
                 f = track_fit(j, camera, tracks[0][on_k], tracks[1][:, on_k],
@@ -293,9 +299,15 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
         accepted_by = "tracks"
         _, f, win, i = fits[0]
         pick = next(r for r in results if r[1] == order[i])
-        pinned = {int(t): float(v) for t, v in enumerate(f.states) if np.isfinite(v)}
-        ts = np.array([0] + sorted(pinned))
-        at_checked_states = np.interp(chk, ts, [0.0] + [pinned[t] for t in ts[1:]])
+        pinned = {int(t): float(v) for t, v in enumerate(f.states)
+                  if f.frame_error_px[t] <= c.search_track_px}
+        at_checked_states = np.array([pinned.get(int(t), np.nan) for t in chk])
+        if np.isnan(at_checked_states).any():  # frames no track informs: the appearance's
+            sc = pick[3]
+            s_app, _ = sc.search(sc.fine, win, np.zeros(len(chk)), sc.span(win),
+                                 c.appearance_steps)
+            at_checked_states = np.where(np.isnan(at_checked_states), s_app,
+                                         at_checked_states)
     elif pick[4]:
         win, at_checked_states = pick[4][0][1], pick[4][0][2]
     else:
@@ -314,14 +326,7 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
         gain = float((scorer.rest[id(scorer.fine)]
                       - frame_costs_at(scorer.fine, scorer.layers[id(scorer.fine)],
                                        with_states(win, at_checked), chk)).mean())
-    if pinned is None:
-        joint = scorer.chained(win, moved)
-    else:
-        # The frames explained too little to choose states; between the frames the tracks
-        # inform, the state moves linearly, and after the last it holds.
-        ts = np.array([0] + sorted(pinned))
-        vs = np.array([0.0] + [pinned[t] for t in sorted(pinned)])
-        joint = with_states(win, np.interp(np.arange(T), ts, vs))
+    joint = scorer.chained(win, moved, pinned)
     axis, st = _signed(joint.axis, joint.states)
     joint = with_states(Joint(joint.type, axis, joint.pivot, st, joint.poses), st)
     evidence = {
