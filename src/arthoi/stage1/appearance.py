@@ -191,11 +191,14 @@ def _object_axes(all_means: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, np.array([0.0, 0.0, 1.0])], 1)
 
 
-def _part_axes(box_means: np.ndarray) -> np.ndarray:
+def _part_axes(box_means: np.ndarray, distinct: float = 1.1) -> np.ndarray | None:
     """[3, 3] columns: the principal axes of the part's points (a tilted lid's width, height
-    and thickness)."""
+    and thickness); None where two spreads are within ``distinct`` of each other (a round
+    door's axes in its plane are arbitrary)."""
     X = box_means - box_means.mean(0)
-    _, _, Vt = np.linalg.svd(X, full_matrices=False)
+    _, sv, Vt = np.linalg.svd(X, full_matrices=False)
+    if (sv[:-1] < distinct * sv[1:]).any():
+        return None
     E = Vt.T.copy()
     if np.linalg.det(E) < 0:
         E[:, 2] *= -1
@@ -223,16 +226,17 @@ def candidate_joints(all_means: np.ndarray, box_means: np.ndarray, T: int,
                      same_deg: float = 5.0) -> list[Joint]:
     """Hinges along the 12 edges of the box of ``box_means`` [M, 3] in the object's frame
     and slides along the box's 3 axes, each with zero states over T frames (world frame);
-    and, when the part's principal axes are more than ``same_deg`` from the object's (a lid
-    tilted open), the hinges along the edges of its box in those axes too."""
+    and, when the part's principal axes are well defined and more than ``same_deg`` from
+    the object's (a lid tilted open), the hinges along the edges of its box in those axes
+    too."""
     E = _object_axes(all_means)
     out = _box_hinges(E, box_means, T)
     mid = E @ ((box_means @ E).min(0) + (box_means @ E).max(0)) / 2
     for k in range(3):
         out.append(Joint("prismatic", E[:, k].copy(), mid.copy(), np.zeros(T),
                          np.repeat(np.eye(4)[None], T, 0)))
-    if len(box_means) >= 3:
-        A = _part_axes(box_means)
+    A = _part_axes(box_means) if len(box_means) >= 3 else None
+    if A is not None:
         cos = np.abs(E.T @ A).max(0)
         if np.degrees(np.arccos(np.clip(cos.min(), 0.0, 1.0))) > same_deg:
             out += _box_hinges(A, box_means, T)

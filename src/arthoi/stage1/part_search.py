@@ -101,29 +101,35 @@ def supporting_unit(means: np.ndarray, pieces: Pieces, band_m: float = 0.01) -> 
     return int(np.argmax(np.bincount(pieces.of[low], minlength=len(pieces.sizes))))
 
 
-def belonging(pieces: Pieces, seed: int, shown: np.ndarray, touch_m: float,
-              small: float = 0.25) -> np.ndarray:
-    """[P] bool: the seed piece and the pieces that belong to it — each hardly shown
-    (``shown`` [P] False) or under ``small`` of the seed's size, touching the set (within
-    ``touch_m``, through others that belong) and touching no piece outside it that is
-    shown and not small (the body)."""
-    sizes, gaps = pieces.sizes, pieces.gaps
-    P = len(sizes)
-    loose = (~shown) | (sizes <= small * sizes[seed])
-    loose[seed] = False
-    anchored = ~loose
-    anchored[seed] = False
-    moving = np.zeros(P, bool)
-    moving[seed] = True
+def grow(gaps: np.ndarray, moving: np.ndarray, loose: np.ndarray, anchored: np.ndarray,
+         touch_m: float) -> np.ndarray:
+    """[P] bool: ``moving`` grown by the ``loose`` units that touch it (``gaps`` [P, P]
+    within ``touch_m``, through others that join) and touch no ``anchored`` one."""
+    moving = moving.copy()
     grew = True
     while grew:
         grew = False
         for p in np.nonzero(loose & ~moving)[0]:
-            near_moving = gaps[p, moving].min() <= touch_m
-            near_anchor = anchored.any() and gaps[p, anchored].min() <= touch_m
-            if near_moving and not near_anchor:
+            near_part = moving.any() and gaps[p, moving].min() <= touch_m
+            near_body = anchored.any() and gaps[p, anchored].min() <= touch_m
+            if near_part and not near_body:
                 moving[p] = grew = True
     return moving
+
+
+def belonging(pieces: Pieces, seed: int, shown: np.ndarray, touch_m: float,
+              small: float = 0.25) -> np.ndarray:
+    """[P] bool: the seed unit and the units that belong to it — each hardly shown
+    (``shown`` [P] False) or under ``small`` of the seed's size, touching the set (within
+    ``touch_m``, through others that belong) and touching no unit outside it that is shown
+    and not small (the body)."""
+    loose = (~shown) | (pieces.sizes <= small * pieces.sizes[seed])
+    loose[seed] = False
+    anchored = ~loose
+    anchored[seed] = False
+    moving = np.zeros(len(pieces.sizes), bool)
+    moving[seed] = True
+    return grow(pieces.gaps, moving, loose, anchored, touch_m)
 
 
 def frame_change(frames: np.ndarray, human_masks: np.ndarray, pixels: np.ndarray,
@@ -316,7 +322,8 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
     at_checked = np.zeros(T)
     at_checked[chk] = at_checked_states
     labels, relabel_ev = member[pieces.of], {"changed": []}
-    if c.relabel_pieces:
+    if c.relabel_pieces and accepted_by != "tracks":  # frames that explain too little to
+        # choose the joint do not relabel its part either
         labels, relabel_ev = relabel_pieces(g, pieces, labels, with_states(win, at_checked),
                                             moved, camera, frames, human_masks, object_mask,
                                             c, base[1])
@@ -358,8 +365,9 @@ def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: n
     A piece that frame 0 or the checked moved frames show (``search_min_seen`` Gaussians on
     the visible surface, off the person, the part at the joint's state) is flipped when
     that lowers the appearance loss (1 - masked local NCC, as step 9) over the checked
-    frames; the others take their Gaussians' majority, and the unit the object stands on
-    (:func:`supporting_unit`) is static. Pieces are tried most seen first,
+    frames; a unit no frame shows moves when it touches the part (within
+    ``search_touch_m``, through others) and touches no shown static unit, and the unit the
+    object stands on (:func:`supporting_unit`) is static. Pieces are tried most seen first,
     each against the labels so far. labels [N] bool; moved [T] bool; ``data``: an
     :func:`appearance_data` of the same frames at full scale, or None. Returns (labels,
     evidence: the pieces flipped and the loss before and after)."""
@@ -411,9 +419,14 @@ def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: n
             member, current = flip, v
             changed.append(trial)
         trials.append(trial)
-    return member[pieces.of], {"changed": changed, "tried": trials,
-                               "loss_before": before, "loss_after": current}
+    # The units no frame shows: with the part where they touch it and touch nothing shown
+    # that stays (a drawer's box behind its front), else static (a drum inside the body).
+    hidden = seen < max(c.search_min_seen, 1)
+    moving = grow(pieces.gaps, member & ~hidden, hidden, ~hidden & ~member, c.search_touch_m)
+    hidden_moving = [int(u) for u in np.nonzero(hidden & moving)[0]]
+    return moving[pieces.of], {"changed": changed, "tried": trials, "hidden_moving":
+                               hidden_moving, "loss_before": before, "loss_after": current}
 
 
-__all__ = ["Pieces", "TrackFit", "belonging", "frame_change", "mesh_parts", "piece_contacts",
-           "relabel_pieces", "search_part", "supporting_unit", "track_fit"]
+__all__ = ["Pieces", "TrackFit", "belonging", "frame_change", "grow", "mesh_parts",
+           "piece_contacts", "relabel_pieces", "search_part", "supporting_unit", "track_fit"]
