@@ -9,11 +9,13 @@ together: its pieces. Each piece frame 0 shows well (``search_min_seen`` Gaussia
 visible surface) is a hypothesis for the moving part, with the pieces that belong to it: a
 piece frame 0 hardly shows, or much smaller than the hypothesis (a handle; a drawer's box
 behind its front), that touches it (within ``search_touch_m``) and touches nothing else
-(the body, the other pieces frame 0 shows well). Each hypothesis gets the hinges on its
+(the body, the other pieces frame 0 shows well). Pieces are first glued into rigid units
+where one lies on the other (a screen on its lid, a washing machine's glass in its ring),
+and the unit the object stands on is never the part. Each hypothesis gets the hinges on its
 box's edges and the slides along its box's axes (step 9's candidates); the hypothesis and
-joint whose best states explain the frames most (step 9's masked local NCC) win, and a
-well-shown piece that touches the winner joins it when moving it too explains more (a
-washing machine's glass in its ring). The answer stands when it explains enough.
+joint whose best states explain the frames most (step 9's masked local NCC) win, and the
+units are relabelled by the frames (:func:`relabel_pieces`). The answer stands when it
+explains enough, or when the few tracks that did move pick the unit and the joint.
 
 Without tracks the moved frames come from the video too: the first frame whose object pixels
 (off the person) differ from frame 0's by ``search_onset`` of the clip's largest difference
@@ -322,18 +324,19 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
     at_checked = np.zeros(T)
     at_checked[chk] = at_checked_states
     labels, relabel_ev = member[pieces.of], {"changed": []}
-    if c.relabel_pieces and accepted_by != "tracks":  # frames that explain too little to
-        # choose the joint do not relabel its part either
+    if c.relabel_pieces and accepted_by == "appearance":  # frames that explain too little
+        # to choose the joint do not relabel its part either
         labels, relabel_ev = relabel_pieces(g, pieces, labels, with_states(win, at_checked),
                                             moved, camera, frames, human_masks, object_mask,
                                             c, base[1])
-    if relabel_ev["changed"]:
+    if (labels != member[pieces.of]).any():
         scorer = scorer_for(np.array([labels[pieces.of == k].mean() > 0.5
                                       for k in range(P)]))
         gain = float((scorer.rest[id(scorer.fine)]
                       - frame_costs_at(scorer.fine, scorer.layers[id(scorer.fine)],
                                        with_states(win, at_checked), chk)).mean())
-    joint = scorer.chained(win, moved, pinned)
+    # A refused answer keeps its checked states only (the caller reports, never uses it).
+    joint = scorer.chained(win, moved, pinned) if accepted_by else with_states(win, at_checked)
     axis, st = _signed(joint.axis, joint.states)
     joint = with_states(Joint(joint.type, axis, joint.pivot, st, joint.poses), st)
     evidence = {
