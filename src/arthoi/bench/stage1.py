@@ -83,7 +83,7 @@ def evaluate(scene_dir: Path, obs, config, scene=None) -> dict:
     dt = time.perf_counter() - t0
     m = result_metrics(r, scene_dir)
     m.update(time_s=dt, peak_mb=mem["peak_mb"], evidence=r.evidence, stats=r.stats,
-             gt_motion_px=motion_px)
+             timings=r.timings, gt_motion_px=motion_px)
     return m
 
 
