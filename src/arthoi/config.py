@@ -727,8 +727,8 @@ class Stage1Config:
     search_parts: int = 4
     """Units tried, those whose frame-0 pixels change most first."""
     search_touch_m: float = 0.0005
-    """Mesh pieces this close (metres) are one rigid unit (a handle on its door); an
-    articulated part keeps a clearance from the body."""
+    """Mesh units this close (metres) touch: a small or hidden unit (a handle, a drawer's
+    box behind its front) that touches the part and no shown static unit moves with it."""
     search_glue: float = 0.15
     """Mesh pieces are one rigid unit where one lies on the other over this share of its
     surface (a screen on its lid); a door meets its carcass along an edge (~2 %)."""
