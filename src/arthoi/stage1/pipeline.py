@@ -210,7 +210,8 @@ def _load_mesh(scene: Scene):
 def _check_appearance(g, labels, mesh, scene: Scene, obs, moved, joint, data, c):
     """docs/stage1.md step 9 (``stage1.appearance``): the joint the frames' appearance
     prefers among the fitted one and the part's box-edge hinges and box-axis slides; a
-    replacement gets its states searched again with every loss. Returns (joint, evidence)."""
+    replacement gets its states searched again with every loss. Returns (joint, evidence,
+    the check's full-scale view, which step 10 reuses)."""
     from arthoi.stage1.appearance import appearance_data, check_joint, part_box_points
     from arthoi.stage1.labels import piece_ids
 
@@ -225,11 +226,11 @@ def _check_appearance(g, labels, mesh, scene: Scene, obs, moved, joint, data, c)
     box = part_box_points(g.means, labels, piece_ids(g.means, mesh))
     alt, evidence = check_joint(*views, joint, moved, g.means, box, track_errors)
     if alt is None:
-        return joint, evidence
+        return joint, evidence, views[1]
     evidence["replaced_joint"] = {"type": joint.type, "axis": joint.axis.tolist(),
                                   "pivot": joint.pivot.tolist(),
                                   "states": joint.states.tolist()}
-    return search_states(data, alt, moved), evidence
+    return search_states(data, alt, moved), evidence, views[1]
 
 
 def _from_appearance(scene: Scene, obs, g, mesh, c, timings: dict, refusal: str,
@@ -445,8 +446,9 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     if coupling is None:  # the single-stage baseline keeps its coupled states
         joint = search_states(data, joint, moved)
         lap("state_search")
+        view = None
         if c.appearance_check and joint.type != "free" and moved.any():
-            joint, evidence["appearance"] = _check_appearance(
+            joint, evidence["appearance"], view = _check_appearance(
                 g, labels, mesh, scene, obs, moved, joint, data, c)
             lap("appearance_check")
         if c.relabel_pieces and joint.type != "free" and moved.any():
@@ -455,7 +457,8 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
             pieces = mesh_parts(g.means, mesh, c.search_touch_m, c.search_glue)
             if pieces is not None:
                 labels, evidence["pieces"] = relabel_pieces(
-                    g, pieces, labels, joint, moved, cam, obs.frames, hm, obs.object_mask, c)
+                    g, pieces, labels, joint, moved, cam, obs.frames, hm, obs.object_mask, c,
+                    view)
                 lap("relabel_pieces")
     stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),
              "unexplained_tracks": n_outliers, "tracks_on_part": on_part,
