@@ -1052,3 +1052,43 @@ def test_track_fit_recovers_a_slide_from_a_few_tracks():
     assert not ok[0] and not ok[3] and ok[-3:].all()
     np.testing.assert_allclose(f.states[ok], s[ok], atol=0.01)
     assert track_fit(hinge, cam, x, px, vis, np.radians(120)).error_px > 2 * f.error_px
+
+
+def test_split_tracks_answer_only_where_the_frames_agree():
+    """Eight tracks on a hinged door and eight on a static panel that jumped at once (a
+    tracker slip under the arm), which a slide of the panel fits better than the hinge fits
+    the door: split, the tracks alone say nothing; they answer with the door's hinge when
+    the appearance ranks that unit and hinge first, and not when it ranks another hinge of
+    the door or another joint of the panel first. Most tracks on one unit answer alone."""
+    from arthoi.stage1.part_search import track_answer, track_fit
+
+    g, labels, cam, x, px, poses, s = _door_tracks("revolute", T=12)
+    door_x, door_px = x[:8], px[:, :8]
+    panel_x = np.stack([np.full(8, 0.28), np.linspace(-0.4, -0.1, 8), np.full(8, 0.2)], 1)
+    panel_px = np.repeat(cam.project(panel_x)[0][None], 12, 0)
+    panel_px[5:] = cam.project(panel_x + np.array([0.1, 0, 0]))[0]
+    vis = np.ones((12, 8), bool)
+    true = Joint("revolute", np.array([0, 0, 1.0]), np.array([-0.25, 0, 0]), np.zeros(12),
+                 np.repeat(np.eye(4)[None], 12, 0))
+    other = Joint("revolute", np.array([0, 0, 1.0]), np.array([0.25, 0, 0]), np.zeros(12),
+                  np.repeat(np.eye(4)[None], 12, 0))
+    slide = Joint("prismatic", np.array([1.0, 0, 0]), np.zeros(3), np.zeros(12),
+                  np.repeat(np.eye(4)[None], 12, 0))
+    fits = []
+    for j in (true, other):
+        f = track_fit(j, cam, door_x, door_px, vis, np.radians(120))
+        fits.append((f.error_px, f, j, 1))
+    f = track_fit(slide, cam, panel_x, panel_px, vis, 0.5)
+    fits.append((f.error_px, f, slide, 2))
+    assert fits[2][0] < fits[0][0] < 1.0 < fits[1][0]
+    c = Stage1Config()
+    held = np.array([10, 8, 8])  # the body holds ten more
+    assert track_answer(fits, held, 26, 2, other, c)[1] is None  # the panel, but no slide
+    assert track_answer(fits, held, 26, 2, slide, c)[1] == "tracks and appearance"
+    best, by = track_answer(fits, held, 26, 1, true, c)
+    assert by == "tracks and appearance" and best[2] is true
+    ok = np.isfinite(best[1].states)
+    np.testing.assert_allclose(best[1].states[ok], s[ok], atol=np.radians(2))
+    assert track_answer(fits, held, 26, 1, other, c)[1] is None
+    best, by = track_answer(fits[:2], np.array([0, 8, 1]), 9, 2, slide, c)
+    assert by == "tracks" and best[2] is true

@@ -208,6 +208,36 @@ def track_fit(joint: Joint, camera, points: np.ndarray, pixels: np.ndarray,
                     float(np.median(np.concatenate(static))))
 
 
+def track_answer(fits: list, held: np.ndarray, n_moving: int, top_unit: int,
+                 top_joint: Joint | None, config: Stage1Config) -> tuple[tuple | None, str | None]:
+    """Whether the few moving tracks pick the part and joint (:func:`search_part`).
+
+    ``fits``: (median error px, :class:`TrackFit`, joint, unit) for each candidate joint of
+    each unit holding tracks; ``held`` [P] the moving tracks on each unit, ``n_moving`` of
+    them in all; ``top_unit`` and ``top_joint`` the unit and joint the appearance ranks
+    first. A fit answers within ``search_track_px`` and ``search_track_ratio`` of what
+    staying put leaves. The tracks alone answer when ``min_tracks_on_part`` of them lie on
+    the unit; split (a static panel's tracks dragged by the door or the arm), only where
+    they agree with the frames: the appearance's first joint is also the best fit on its
+    unit. Returns (the fit that answers, or the best one to report, or None;
+    "tracks", "tracks and appearance", or None)."""
+    c = config
+    fits = sorted(fits, key=lambda f: f[0])
+
+    def fitting(f):
+        return f[0] <= c.search_track_px and f[0] <= c.search_track_ratio * f[1].static_px
+
+    alone = [f for f in fits if held[f[3]] >= c.min_tracks_on_part * n_moving]
+    on_top = [f for f in fits if f[3] == top_unit]
+    agreed = on_top[:1] if on_top and top_joint is not None and on_top[0][2] is top_joint \
+        else []
+    if alone and fitting(alone[0]):
+        return alone[0], "tracks"
+    if agreed and fitting(agreed[0]):
+        return agreed[0], "tracks and appearance"
+    return (alone[:1] or agreed or fits[:1] or [None])[0], None
+
+
 def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
                 object_alpha: np.ndarray, object_depth: np.ndarray, config: Stage1Config,
                 tracks: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -222,15 +252,18 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
             [T, M, 2], visible [T, M]), or None. A unit holding ``search_min_tracks`` of them
             is tried first, and when the frames alone explain too little and it holds
             ``min_tracks_on_part`` of them (tracks on other units moved for another
-            reason; with their say split, they say nothing), the candidate that
+            reason; with their say split, they say nothing alone), the candidate that
             reprojects them within ``search_track_px`` (and ``search_track_ratio`` of what
-            staying put leaves) answers, its states from them on the frames where they moved
-            and it explains them (mean error within ``search_track_px``), the appearance's
-            chain through those elsewhere.
+            staying put leaves) answers. Split, they answer where they agree with the
+            frames: the unit and joint the appearance ranks first, when that joint fits the
+            tracks on that unit best and within the same bounds. Either way its states come
+            from the tracks on the frames where they moved and it explains them (mean error
+            within ``search_track_px``), the appearance's chain through those elsewhere.
     Returns:
         (labels [N] bool, joint with its states on every frame, moved [T] bool, evidence),
         or None with no hypothesis to try. ``evidence["accepted_by"]`` is "appearance",
-        "tracks", or None where neither explains enough (the caller refuses).
+        "tracks", "tracks and appearance", or None where nothing explains enough (the
+        caller refuses).
     """
     c = config
     pieces = mesh_parts(g.means, mesh, c.search_touch_m, c.search_glue)
@@ -288,25 +321,26 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
         cands = candidate_joints(g.means, g.means[pieces.of == k], T)
         _, final = scorer.rank(cands)
         results.append((final[0][0] if final else 0.0, k, member, scorer, final))
-        if tracked(k) and held[k] >= c.min_tracks_on_part * len(tracks[0]):
+        if tracked(k):
             on_k = pieces.of[nn] == k
             for j in cands:
                 f = track_fit(j, camera, tracks[0][on_k], tracks[1][:, on_k],
                               tracks[2][:, on_k], scorer.span(j))
-                fits.append((f.error_px, f, j, len(results) - 1))
+                fits.append((f.error_px, f, j, k))
     results.sort(key=lambda r: -r[0])
-    fits.sort(key=lambda x: x[0])
+    top = results[0]
+    best, by_tracks = track_answer(fits, held, len(tracks[0]) if tracks is not None else 0,
+                                   top[1], top[4][0][1] if top[4] else None, c)
     accepted_by = None
     pinned = None
     pick = results[0]
     if pick[4] and pick[0] >= c.appearance_min_explained:
         accepted_by = "appearance"
         win, at_checked_states = pick[4][0][1], pick[4][0][2]
-    elif fits and fits[0][0] <= c.search_track_px \
-            and fits[0][0] <= c.search_track_ratio * fits[0][1].static_px:
-        accepted_by = "tracks"
-        _, f, win, i = fits[0]
-        pick = next(r for r in results if r[1] == order[i])
+    elif by_tracks:
+        accepted_by = by_tracks
+        _, f, win, unit = best
+        pick = next(r for r in results if r[1] == unit)
         pinned = {int(t): float(v) for t, v in enumerate(f.states)
                   if f.frame_error_px[t] <= c.search_track_px}
         at_checked_states = np.array([pinned.get(int(t), np.nan) for t in chk])
@@ -342,11 +376,11 @@ def search_part(g, mesh, camera, frames: np.ndarray, human_masks: np.ndarray,
     evidence = {
         "accepted_by": accepted_by, "explained": gain, "onset_frame": onset,
         "frames": chk.tolist(),
-        "tracks": ({"error_px": fits[0][0], "static_px": fits[0][1].static_px,
-                    "joint": {"type": fits[0][2].type, "axis": fits[0][2].axis.tolist(),
-                              "pivot": fits[0][2].pivot.tolist()},
+        "tracks": ({"error_px": best[0], "static_px": best[1].static_px, "unit": int(best[3]),
+                    "joint": {"type": best[2].type, "axis": best[2].axis.tolist(),
+                              "pivot": best[2].pivot.tolist()},
                     "on_units": {int(k): int(held[k]) for k in np.nonzero(held)[0]},
-                    "frames_with_states": len(pinned or {})} if fits else None),
+                    "frames_with_states": len(pinned or {})} if best else None),
         "rest_appearance_loss": float(scorer.rest[id(scorer.fine)].mean()),
         "pieces": relabel_ev,
         "hypotheses": [{"unit": int(k), "gaussians": int(pieces.sizes[m].sum()),
@@ -432,4 +466,5 @@ def relabel_pieces(g, pieces: Pieces, labels: np.ndarray, joint: Joint, moved: n
 
 
 __all__ = ["Pieces", "TrackFit", "belonging", "frame_change", "grow", "mesh_parts",
-           "piece_contacts", "relabel_pieces", "search_part", "supporting_unit", "track_fit"]
+           "piece_contacts", "relabel_pieces", "search_part", "supporting_unit", "track_answer",
+           "track_fit"]

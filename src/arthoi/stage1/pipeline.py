@@ -270,8 +270,12 @@ def _from_appearance(scene: Scene, obs, g, mesh, c, timings: dict, refusal: str,
                           + (f"in the frames' appearance a {joint.type} joint of a mesh part "
                              f"explains {ev['explained']:.3f} of the change from frame 0"
                              if ev["accepted_by"] == "appearance" else
-                             f"a {joint.type} joint of the mesh part holding the few moving "
-                             f"tracks reprojects them within "
+                             f"a {joint.type} joint of the mesh part "
+                             + ("holding the few moving tracks"
+                                if ev["accepted_by"] == "tracks" else
+                                f"the frames' appearance ranks first (explaining "
+                                f"{ev['explained']:.3f} of the change)")
+                             + f" reprojects its moving tracks within "
                              f"{ev['tracks']['error_px']:.2f} px")}
     T = len(obs.frames)
     motion = FrameMotion(np.zeros((T, 6)), joint.poses, [])
