@@ -85,7 +85,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         return run_stage1_bench(args.suite, ablations=args.ablations, json_path=args.json,
                                 categories=args.categories, scenes_dir=args.scenes,
-                                config=load_config(args.config))
+                                config=load_config(args.config), variants=args.variants)
     if args.what == "stage2":
         from arthoi.bench.stage2 import run_stage2_bench
 
@@ -146,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stage1: also run without binding, tracking, rendering losses; stage2: "
                         "without contact, collision, foot-sliding losses; both: the "
                         "single-stage joint optimisation")
+    b.add_argument("--variants", nargs="+",
+                   help="stage1 with --ablations: only these variants (full, no_binding, "
+                        "no_tracking, no_rendering, joint_optimisation)")
     b.add_argument("--object", choices=["stage1", "gt"], default="stage1",
                    help="stage2: refine on Stage I's object (default) or on the ground-truth "
                         "articulation (Stage II alone)")

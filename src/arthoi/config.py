@@ -690,6 +690,11 @@ class Stage1Config:
     searched first on a crop of half that side."""
     appearance_finalists: int = 3
     """Candidates searched again on the finer crop."""
+    appearance_screen: int = 8
+    """With more candidates than this, each is first searched on every other checked frame
+    (coarse crop) and only this many best go on to the rest (a part's wrong hinges explain
+    little on any frame; the coarse search is most of the check's time). 0: all on every
+    frame."""
     appearance_blur: int = 3
     """Side (px) of the box blur on both crops' images before they are compared: a fine
     texture matches only within a few degrees, narrower than the grids' spacing."""
@@ -810,6 +815,9 @@ class Stage1Config:
                      "appearance_same_pivot_m"):
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage1.{name} must be > 0, got {getattr(self, name)}")
+        if self.appearance_screen < 0:
+            raise ArthoiError(f"stage1.appearance_screen must be >= 0, got "
+                              f"{self.appearance_screen}")
         if self.search_min_tracks < 1 or not self.search_track_px > 0 \
                 or not 0 < self.search_track_ratio < 1:
             raise ArthoiError("stage1.search_min_tracks must be >= 1, search_track_px > 0 "

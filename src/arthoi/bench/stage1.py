@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from arthoi.errors import ArthoiError
+
 VARIANTS = {
     "full": {},
     "no_binding": {"use_binding": False},
@@ -153,7 +155,7 @@ def summarise(rows: list[tuple[str, dict]], cols=None) -> dict:
 
 def run_stage1_bench(suite_name: str, ablations: bool = False, json_path: str | None = None,
                      scenes_dir: str | None = None, categories: list[str] | None = None,
-                     config=None, log=print) -> int:
+                     config=None, log=print, variants: list[str] | None = None) -> int:
     from arthoi.bench.suites import ensure_scenes, get_suite, scene_name
     from arthoi.config import Config
     from arthoi.perception.observe import observe
@@ -161,7 +163,14 @@ def run_stage1_bench(suite_name: str, ablations: bool = False, json_path: str | 
 
     suite = get_suite(suite_name)
     scenes = ensure_scenes(suite, scenes_dir, log=log)
-    variants = VARIANTS if ablations else {"full": {}}
+    if variants and not ablations:
+        raise ArthoiError("bench stage1: --variants needs --ablations")
+    unknown = sorted(set(variants or []) - set(VARIANTS))
+    if unknown:
+        raise ArthoiError(f"bench stage1: unknown variants {unknown}; choose from "
+                          f"{list(VARIANTS)}")
+    variants = ({v: VARIANTS[v] for v in VARIANTS if v in variants} if variants
+                else VARIANTS) if ablations else {"full": {}}
     results: dict[str, list] = {v: [] for v in variants}
     for category, seed, path in scenes:
         if categories and category not in categories:

@@ -395,10 +395,12 @@ class Scorer:
                                       for t in frames]) for d in (coarse, fine)}
 
     def search(self, d: MotionData, j: Joint, centres: np.ndarray, half: float, steps: int,
-               rounds: int = 0) -> tuple[np.ndarray, float]:
-        s, cost = best_states(d, self.layers[id(d)], j, self.frames, centres, half, steps,
-                              rounds)
-        return s, float((self.rest[id(d)] - cost).mean())
+               rounds: int = 0, which=slice(None)) -> tuple[np.ndarray, float]:
+        """:func:`best_states` on ``frames[which]`` (``centres`` one per such frame);
+        (states, the change explained there)."""
+        s, cost = best_states(d, self.layers[id(d)], j, self.frames[which], centres, half,
+                              steps, rounds)
+        return s, float((self.rest[id(d)][which] - cost).mean())
 
     def span(self, j: Joint) -> float:
         c = self.config
@@ -409,16 +411,35 @@ class Scorer:
         return 2 * self.span(j) / (self.config.appearance_steps - 1)
 
     def rank(self, candidates: list[Joint]) -> tuple[list, list]:
-        """Every candidate's states searched over its whole range on the coarse crop, the
-        ``appearance_finalists`` best again around those states on the fine one. Returns
-        (coarse, final): lists of (explained, joint, states on the frames[, coarse
-        explained]), best first."""
-        zeros = np.zeros(len(self.frames))
+        """Every candidate's states searched over its whole range on the coarse crop (with
+        more than ``appearance_screen`` candidates, on every other frame first, the
+        ``appearance_screen`` best then on the rest), the ``appearance_finalists`` best
+        again around those states on the fine one. Returns (coarse, final): lists of
+        (explained, joint, states on the frames[, coarse explained]), best first; coarse
+        holds the candidates searched on every frame."""
+        c = self.config
+        n = len(self.frames)
+        full = np.arange(n)
+        screen = full[::2] if c.appearance_screen and len(candidates) > c.appearance_screen \
+            and n > 1 else full
+
+        def coarse(cand, which):
+            return self.search(self.coarse, cand, np.zeros(len(which)), self.span(cand),
+                               c.appearance_steps, which=which)
+
         first = []
         for cand in candidates:
-            s, gain = self.search(self.coarse, cand, zeros, self.span(cand),
-                                  self.config.appearance_steps)
+            s, gain = coarse(cand, screen)
             first.append((gain, cand, s))
+        if len(screen) < n:  # the screen's best on the remaining frames too
+            first.sort(key=lambda x: -x[0])
+            rest = np.setdiff1d(full, screen)
+            for i, (g0, cand, s0) in enumerate(first[:c.appearance_screen]):
+                s1, g1 = coarse(cand, rest)
+                s = np.zeros(n)
+                s[screen], s[rest] = s0, s1
+                first[i] = ((g0 * len(screen) + g1 * len(rest)) / n, cand, s)
+            first = first[:c.appearance_screen]
         first.sort(key=lambda x: -x[0])
         final = []
         for g0, cand, s0 in first[:self.config.appearance_finalists]:
