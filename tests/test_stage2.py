@@ -147,8 +147,12 @@ def test_hold_evidence_tells_the_holding_hand_from_one_in_front():
                         + poses[4:12, :3, 3])[0]
     spread = np.linalg.norm(uv - np.median(uv, axis=0), axis=1).mean()
     assert 0.6 * spread < held["followed"] < spread
-    # A hand that stays still follows none of the motion, wherever it is.
-    assert 0.8 < still["error"] <= 1.0 and still["followed"] < 0.1 * held["followed"]
+    # A hand that stays still follows none of the motion, wherever it is; one that moves
+    # against it follows less than that (the part's motion is not its doing: no hold).
+    assert 0.8 < still["error"] <= cfg.hold_max_error and still["followed"] < 0.1 * held["followed"]
+    against = hold_evidence(camera, poses, handle, 2 * holder[4] - holder, 4, 12,
+                            cfg.hold_noise_px)
+    assert against["error"] > 1.5 * cfg.hold_max_error and against["followed"] < 0
     offset = hold_evidence(camera, poses, handle, idle + 40.0, 4, 12, cfg.hold_noise_px)
     assert offset["error"] == pytest.approx(still["error"])
     # Its offset from the handle's path is the keypoints' noise (1.5 px); a hand that goes

@@ -882,7 +882,11 @@ class Stage2Config:
     hold_error: float = 0.5
     """A second hand holds too when its following error (the share of the held point's image
     motion it did not follow; 0 follows, 1 stays still) is at most this; the hand that
-    follows the most of its point's motion (pixels) always holds."""
+    follows the most of its point's motion (pixels) holds..."""
+    hold_max_error: float = 1.0
+    """...when its following error is under this (1: no better than a hand that stays still
+    would; on the standard suite's true objects the holding hands' errors are 0.10-0.69): a
+    part's motion that no hand follows is Stage I's, not the person's."""
     hold_gap_m: float = 0.25
     """A hand holds only if the initial motion's hand is within this of its held point
     (median over the grasp; across the line of sight when it is not clearly seen, its depth a
@@ -990,7 +994,8 @@ class Stage2Config:
             if not 0 < getattr(self, name) < 1:
                 raise ArthoiError(f"stage2.{name} must be in (0, 1), got {getattr(self, name)}")
         for name in ("hand_radius_scale", "hand_min_radius_px", "hold_reach_px",
-                     "hold_error", "release_px", "hold_travel_ratio", "hold_gap_m",
+                     "hold_error", "hold_max_error", "release_px", "hold_travel_ratio",
+                     "hold_gap_m",
                      "learning_rate", "silhouette_sigma_px", "prior_sigma_rad", "prior_sigma_m",
                      "contact_sigma_m", "sdf_spacing_m", "foot_contact_height_m",
                      "grasp_max_deg", "grasp_keep_contact_m", "hand_surface_m"):

@@ -9,7 +9,9 @@ P(t) and taken back to the part's frame (median over the grasp). A hand holds th
 its keypoints follow that point's projection while the part moves (``hold_evidence``):
 overlap in the image alone is not enough, a hand hanging in front of a door overlaps it
 without holding it. Of the hands near their held points in 3D (the initial motion's hand
-within ``hold_gap_m``), the one that follows most of the point's motion holds; the other too
+within ``hold_gap_m``), the one that follows most of the point's motion holds, unless it
+follows no better than a hand that stays still (a few pixels of Stage-I jitter after the part
+stopped, which no hand made, ``hold_max_error``); the other too
 when it also follows closely, within the keypoints' noise (a box carried in two hands);
 neither when its held point travels far more than the initial motion's hand (a Stage-I
 motion the hand did not make; across the line of sight only when the hand is hidden, its
@@ -373,10 +375,14 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
         near = [k for k in range(2)
                 if evidence[k] is not None and evidence[k]["gap"] <= config.hold_gap_m]
         best = max(near, key=lambda k: evidence[k]["followed"], default=None)
-        holders = [k for k in near if k == best or (
-            evidence[k]["error"] <= config.hold_error
-            and evidence[k]["offset_px"] <= config.hold_noise_px)]
         refused = {}
+        if best is not None and not evidence[best]["error"] < config.hold_max_error:
+            refused[HANDS[best]] = (f"it follows the held point no better than a still hand "
+                                    f"would (error {evidence[best]['error']:.2f})")
+            best = None
+        holders = [k for k in near if k == best or (
+            HANDS[k] not in refused and evidence[k]["error"] <= config.hold_error
+            and evidence[k]["offset_px"] <= config.hold_noise_px)]
         for k in holders:
             point_m = _travel(evidence[k]["path"], evidence[k]["eye"])
             hand_m = _travel(hand_joints[start:end, k], evidence[k]["eye"])
