@@ -184,6 +184,13 @@ def test_holds_extend_while_the_hand_stays_at_the_held_point():
     clear = np.ones(len(r), bool)
     clear[11:] = False
     assert hold_span(r, 3, 14, 6.0, 8, clear) == (2, 14)
+    # A hand still far from the point in 3D (on its line of sight, coming toward the camera)
+    # has not arrived, whatever its image says.
+    close = np.ones(len(r), bool)
+    close[2] = False
+    assert hold_span(r, 3, 9, 6.0, 8, close=close) == (3, 11)
+    close[10] = False
+    assert hold_span(r, 3, 9, 6.0, 8, close=close) == (3, 10)
 
 
 class _Keypoints:

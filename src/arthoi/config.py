@@ -909,7 +909,13 @@ class Stage2Config:
     """A grasp extends to frames before and after the motion while the hand stays within this
     many pixels more than at the grasp's end of the held point's projection."""
     max_hold_frames: int = 8
-    """...and by at most this many frames each way."""
+    """...and by at most this many frames each way..."""
+    hold_extend_m: float = 0.10
+    """...while the initial motion's hand is within this much more of the held point than its
+    median over the grasp (``hold_gap_m``'s distance): on Stage I's drawer_0 the right hand
+    stays on the handle's image from frame 8 but reaches it at 13 (0.27 m away at 8, 0.06 m
+    over the grasp). On the suite's true objects 0.10 m drops 12 of the 66 hand-frames held
+    beyond the truth and 3 of its 394; 0.05 m, 31 and 32."""
     grasp_gap_frames: int = 6
     """Runs of moving frames separated by at most this many still frames are one grasp."""
     hand_surface_m: float = 0.03
@@ -1004,7 +1010,8 @@ class Stage2Config:
         for name in ("w_keypoints", "w_silhouette", "w_prior", "w_contact", "w_collision",
                      "w_foot_sliding", "w_floor", "w_smooth", "w_limits", "collision_margin_m",
                      "target_offset_m", "part_dilate_px", "iterations", "num_threads",
-                     "hold_noise_px", "grasp_gap_frames", "hold_travel_slack_m"):
+                     "hold_noise_px", "grasp_gap_frames", "hold_travel_slack_m",
+                     "hold_extend_m"):
             if getattr(self, name) < 0:
                 raise ArthoiError(f"stage2.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("min_contact_pixels", "max_lift_pixels", "moving_window_frames",

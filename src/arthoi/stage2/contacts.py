@@ -18,7 +18,7 @@ motion the hand did not make; across the line of sight only when the hand is hid
 depth a guess). A hand clearly seen in front of the part grips it where it would touch it
 along its lines of sight (``first_touch``), not at the surface seen behind it.
 A hold spans the grasp, trimmed where the hand has left the point and extended while it stays
-there (approach and release). Targets are the held points moved with the part. Frames:
+there (approach and release) in the image and, in the initial motion, in 3D. Targets are the held points moved with the part. Frames:
 world; pixels OpenCV.
 """
 
@@ -211,7 +211,8 @@ def hold_evidence(camera, poses: np.ndarray, point: np.ndarray, centres: np.ndar
 
 
 def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
-              max_frames: int, clear: np.ndarray | None = None) -> tuple[int, int]:
+              max_frames: int, clear: np.ndarray | None = None,
+              close: np.ndarray | None = None) -> tuple[int, int]:
     """The frames a hand holds, from a grasp [start, end) and its residual
     (``hold_evidence``): first the grasp's ends are trimmed while the hand is seen clearly
     (``clear`` [T] bool; every frame when None) more than ``release_px`` beyond its median
@@ -219,8 +220,11 @@ def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
     go; a hand hidden behind the part, its keypoints guessed, is not evidence that it let
     go); then the hold grows both ways while the hand stays at the held point, its residual
     at most ``release_px`` above the hold's at that end, for at most ``max_frames`` frames
-    each way; a frame where the hand is not seen ends it."""
+    each way, and (``close`` [T] bool, if given) while the hand is near the point in 3D (a
+    hand coming toward the camera onto the handle stays on its image long before it
+    arrives); a frame where the hand is not seen ends it."""
     T = len(residual)
+    close = np.ones(T, bool) if close is None else close
     inside = residual[start:end][np.isfinite(residual[start:end])]
     if len(inside):
         limit = float(np.median(inside)) + release_px
@@ -234,13 +238,13 @@ def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
     near = near[np.isfinite(near)]
     if len(near):
         limit = float(np.median(near)) + release_px
-        while s > 0 and start - s < max_frames and residual[s - 1] <= limit:
+        while s > 0 and start - s < max_frames and residual[s - 1] <= limit and close[s - 1]:
             s -= 1
     far = residual[max(start, end - 3):end]
     far = far[np.isfinite(far)]
     if len(far):
         limit = float(np.median(far)) + release_px
-        while e < T and e - end < max_frames and residual[e] <= limit:
+        while e < T and e - end < max_frames and residual[e] <= limit and close[e]:
             e += 1
     return s, e
 
@@ -391,9 +395,13 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
                                      f"moves {hand_m:.2f} m")
         holders = [k for k in holders if HANDS[k] not in refused]
         for k in holders:
-            s, e = hold_span(evidence[k]["residual"], start, end, config.release_px,
+            ev = evidence[k]
+            X = poses[:, :3, :3] @ ev["point"] + poses[:, :3, 3]
+            dist = np.linalg.norm(_across_sight(hand_joints[:, k] - X, X, ev["eye"]), axis=1)
+            s, e = hold_span(ev["residual"], start, end, config.release_px,
                              config.max_hold_frames,
-                             confidence[:, k] >= config.hand_clear_confidence)
+                             confidence[:, k] >= config.hand_clear_confidence,
+                             dist <= ev["gap"] + config.hold_extend_m)
             active[s:e, k] = True
             local[s:e, k] = evidence[k]["point"] + config.target_offset_m * evidence[k]["out"]
         grasps.append({"frames": [start, end], "holders": [HANDS[k] for k in holders],
