@@ -18,8 +18,8 @@ motion the hand did not make; across the line of sight only when the hand is hid
 depth a guess). A hand clearly seen in front of the part grips it where it would touch it
 along its lines of sight (``first_touch``), not at the surface seen behind it.
 A hold spans the grasp, trimmed where the hand has left the point and extended while it stays
-there (approach and release) in the image and, in the initial motion, in 3D. Targets are the held points moved with the part. Frames:
-world; pixels OpenCV.
+there (approach and release) in the image and, in the initial motion, in 3D. Targets are the
+held points moved with the part. Frames: world; pixels OpenCV.
 """
 
 from __future__ import annotations
