@@ -833,8 +833,9 @@ def test_appearance_check_replaces_a_wrong_joint_with_the_hinge_the_frames_show(
     """The door's frames and no track: a slide fitted where the door swings is replaced by
     the hinge on the door's left edge, with states within a few degrees of the swing; the
     true hinge, fitted, stays. Explaining the frames better but not by the margin, the
-    hinge replaces the slide only if the tracks fit it about as well. The check's composite of the static and moving layers equals
-    the whole object's rendering where they do not interleave."""
+    hinge replaces the slide only if the tracks fit it about as well. The check's composite
+    of the static and moving layers equals the whole object's rendering where they do not
+    interleave."""
     import torch
 
     from arthoi.stage1.appearance import (appearance_data, check_joint, _render_layer,
@@ -883,6 +884,16 @@ def test_appearance_check_replaces_a_wrong_joint_with_the_hinge_the_frames_show(
         kept, ev = check_joint(*strict, slide, moved, g.means, g.means[labels],
                                track_errors=errs)
         assert kept is None and not ev["replaced"]
+    # The chain through every frame reuses the ranking's coarse costs on the checked frames:
+    # the same states as computing them again.
+    from arthoi.stage1.appearance import Scorer, candidate_joints, chain_states, check_frames
+
+    sc = Scorer(*views, check_frames(moved, 6))
+    win = sc.rank(candidate_joints(g.means, g.means[labels], T))[1][0][1]
+    assert set(sc._grid_costs[id(win)][1]) == set(sc.frames.tolist())
+    fresh = chain_states(views[0], fine, sc.layers[id(views[0])], sc.layers[id(fine)], win,
+                         moved, sc.span(win), fine.config)
+    np.testing.assert_array_equal(sc.chained(win, moved).states, fresh)
 
 
 def test_candidate_joints_lie_on_the_part_box_edges_in_the_object_frame():
@@ -1092,3 +1103,75 @@ def test_split_tracks_answer_only_where_the_frames_agree():
     assert track_answer(fits, held, 26, 1, other, c)[1] is None
     best, by = track_answer(fits[:2], np.array([0, 8, 1]), 9, 2, slide, c)
     assert by == "tracks" and best[2] is true
+
+
+# ---------------------------------------------------------------------------------------------
+# Step 12: the states kept where the moving part does not pass into the static part.
+
+
+def _box_mesh(lo, hi):
+    import trimesh
+
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    return trimesh.creation.box(extents=hi - lo,
+                                transform=trimesh.transformations.translation_matrix((lo + hi) / 2))
+
+
+def _surface(mesh, n=3000):
+    import trimesh
+
+    return trimesh.sample.sample_surface(mesh, n, seed=0)[0]
+
+
+def test_free_range_stops_a_lid_where_it_lies_on_its_base():
+    """A lid upright on a hinge along x at the origin closes by +90 deg onto a base whose top
+    is 2 mm below the hinge: beyond 90 deg its far end passes into the base (3 mm deeper
+    within a degree and a half), so the bound is just past 90 deg; opening the other way is
+    free."""
+    from arthoi.config import Stage1Config
+    from arthoi.stage1.joint import Joint
+    from arthoi.stage1.limits import free_range
+
+    base = _box_mesh([-0.15, -0.25, -0.022], [0.15, 0.0, -0.002])
+    lid = _box_mesh([-0.15, 0.0, 0.0], [0.15, 0.01, 0.2])
+    pts = _surface(lid)
+    pts = pts[np.hypot(pts[:, 1], pts[:, 2]) > 0.1]  # the outer half, as bound_states keeps
+    c = Stage1Config()
+    states = np.deg2rad(np.array([0.0, 30.0, 80.0, 100.0, 120.0]))
+    j = Joint("revolute", np.array([1.0, 0.0, 0.0]), np.zeros(3), states, None)
+    (lo, hi), ev = free_range(base, pts, j, c)
+    assert np.isinf(lo) and ev["rest_buried_share"] == 0.0
+    assert 90.0 <= np.rad2deg(hi) <= 93.0
+    # The other way (opening beyond upright) the lid never meets the base.
+    j2 = Joint("revolute", np.array([-1.0, 0.0, 0.0]), np.zeros(3), states, None)
+    assert free_range(base, pts, j2, c)[0] == (-np.inf, np.inf)
+
+
+def test_bound_states_clamps_a_slide_at_the_wall_and_needs_a_mesh():
+    """A block 1 cm in front of a wall slides back 3 cm and forward 5 cm: the states past the
+    wall (plus the 3 mm margin) are set to the bound, the others kept; without a mesh, or
+    with ``state_bound`` off, nothing changes."""
+    import trimesh
+
+    from arthoi.config import Stage1Config
+    from arthoi.stage1.joint import Joint, with_states
+    from arthoi.stage1.limits import bound_states
+
+    wall = _box_mesh([-0.2, -0.05, 0.0], [0.2, -0.01, 0.3])
+    block = _box_mesh([-0.1, 0.0, 0.05], [0.1, 0.1, 0.25])
+    mesh = trimesh.util.concatenate([wall, block])
+    means = np.concatenate([_surface(wall), _surface(block)])
+    labels = np.arange(len(means)) >= 3000
+    s = np.array([0.0, -0.005, -0.012, -0.02, -0.03, 0.02, 0.05])
+    j = with_states(Joint("prismatic", np.array([0.0, 1.0, 0.0]), np.zeros(3), s,
+                          np.repeat(np.eye(4)[None], len(s), 0)), s)
+    c = Stage1Config()
+    out, ev = bound_states(j, mesh, means, labels, c)
+    lo = ev["range"][0]
+    assert -0.0135 <= lo <= -0.0125 and ev["range"][1] == np.inf
+    np.testing.assert_allclose(out.states, np.maximum(s, lo))
+    assert ev["frames_changed"] == 2
+    np.testing.assert_allclose(out.poses[3][:3, 3], [0.0, lo, 0.0], atol=1e-12)
+    assert bound_states(j, None, means, labels, c)[0] is j
+    c.state_bound = False
+    assert bound_states(j, mesh, means, labels, c)[1] == {"applied": False}

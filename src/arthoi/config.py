@@ -465,10 +465,12 @@ class BodyFitConfig:
 class Stage1Config:
     """Stage I, object articulation (SPEC §3.2). Defaults are SPEC's."""
 
-    num_threads: int = 1
+    num_threads: int = 2
     """torch CPU threads during Stage I. Fixed, so the machine's core count does not change
     the result (float sums in the rasteriser and the solvers depend on the thread count); 0
-    leaves torch's setting (faster on many cores)."""
+    leaves torch's setting (faster on many cores). Two: the appearance check's batched
+    renders run 1.3-1.5x faster than on one (laptop_1's Stage I 158 s vs 200 s on this
+    2-core machine); with two processes sharing two cores, give each one."""
 
     tau_f: float = 0.02
     """A track is dynamic when its largest displacement from its first visible position,
@@ -746,6 +748,23 @@ class Stage1Config:
     relabel_min_gain: float = 0.001
     """...flipping a piece when that lowers the appearance loss by more than this (a piece
     the frames hardly show moves it by ~1e-4 either way)."""
+    state_bound: bool = True
+    """At the end, keep the joint's states where the moving part does not pass into the
+    static part (``stage1.limits``; needs the object's mesh)..."""
+    bound_margin_m: float = 0.003
+    """...a moving-part point counts as inside the static part deeper than this..."""
+    bound_max_share: float = 0.01
+    """...and a state is free while the share of such points exceeds that at rest by at most
+    this..."""
+    bound_outer: float = 0.5
+    """...counting, of a hinged part, only the points farther from the axis than this fraction
+    of the farthest (near the axis a pivot error buries points as deep as the state does)..."""
+    bound_step_deg: float = 2.0
+    """...searched from rest in steps of this (revolute)..."""
+    bound_step_m: float = 0.005
+    """...or of this (prismatic), then by bisection..."""
+    bound_points: int = 2000
+    """...on at most this many of the moving part's Gaussian centres."""
     search_min_tracks: int = 3
     """A unit holding this many of the tracks that moved (too few to go on with) is tried
     first..."""
@@ -829,6 +848,13 @@ class Stage1Config:
             raise ArthoiError(f"stage1.search_glue must be in (0, 1], got {self.search_glue}")
         if not 0 < self.search_onset < 1:
             raise ArthoiError(f"stage1.search_onset must be in (0, 1), got {self.search_onset}")
+        if self.bound_margin_m < 0 or not 0 <= self.bound_max_share < 1 \
+                or not 0 <= self.bound_outer < 1 \
+                or not self.bound_step_deg > 0 or not self.bound_step_m > 0 \
+                or self.bound_points < 1:
+            raise ArthoiError("stage1.bound_margin_m must be >= 0, bound_max_share and bound_outer in "
+                              "[0, 1), "
+                              "bound_step_deg and bound_step_m > 0 and bound_points >= 1")
         for name in ("appearance_smooth", "appearance_reach", "appearance_min_std",
                      "appearance_margin", "appearance_min_explained",
                      "appearance_track_margin_px"):

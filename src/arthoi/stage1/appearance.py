@@ -393,6 +393,21 @@ class Scorer:
         eye = torch.eye(4)[None]
         self.rest = {id(d): np.array([appearance_losses(d, self.layers[id(d)], int(t), eye)[0]
                                       for t in frames]) for d in (coarse, fine)}
+        self._grid_costs: dict[int, tuple[Joint, dict[int, np.ndarray]]] = {}
+
+    def grid(self, j: Joint) -> np.ndarray:
+        """The coarse search's states of ``j``: ``appearance_steps`` over its whole range."""
+        return np.linspace(-self.span(j), self.span(j), self.config.appearance_steps)
+
+    def grid_costs(self, j: Joint, t: int) -> np.ndarray:
+        """The coarse crop's appearance loss at frame t over :meth:`grid` (kept per joint, so
+        the chain through every frame reuses the ranking's)."""
+        if id(j) not in self._grid_costs or self._grid_costs[id(j)][0] is not j:
+            self._grid_costs[id(j)] = (j, {})
+        known = self._grid_costs[id(j)][1]
+        if t not in known:
+            known[t] = frame_costs(self.coarse, self.layers[id(self.coarse)], j, t, self.grid(j))
+        return known[t]
 
     def search(self, d: MotionData, j: Joint, centres: np.ndarray, half: float, steps: int,
                rounds: int = 0, which=slice(None)) -> tuple[np.ndarray, float]:
@@ -423,9 +438,10 @@ class Scorer:
         screen = full[::2] if c.appearance_screen and len(candidates) > c.appearance_screen \
             and n > 1 else full
 
-        def coarse(cand, which):
-            return self.search(self.coarse, cand, np.zeros(len(which)), self.span(cand),
-                               c.appearance_steps, which=which)
+        def coarse(cand, which):  # best_states over the grid, its costs kept
+            costs = np.stack([self.grid_costs(cand, int(t)) for t in self.frames[which]])
+            return (self.grid(cand)[costs.argmin(1)],
+                    float((self.rest[id(self.coarse)][which] - costs.min(1)).mean()))
 
         first = []
         for cand in candidates:
@@ -450,21 +466,25 @@ class Scorer:
 
     def chained(self, j: Joint, moved: np.ndarray, pinned: dict | None = None) -> Joint:
         """``j`` with its states on every frame (:func:`chain_states`)."""
+        known = self._grid_costs[id(j)][1] if id(j) in self._grid_costs \
+            and self._grid_costs[id(j)][0] is j else {}
         return with_states(j, chain_states(self.coarse, self.fine, self.layers[id(self.coarse)],
                                            self.layers[id(self.fine)], j, moved,
-                                           self.span(j), self.config, pinned))
+                                           self.span(j), self.config, pinned, known))
 
 
 def chain_states(coarse: MotionData, fine: MotionData, coarse_layers: Layers,
                  fine_layers: Layers, joint: Joint, moved: np.ndarray, half: float,
-                 c: Stage1Config, pinned: dict | None = None) -> np.ndarray:
+                 c: Stage1Config, pinned: dict | None = None,
+                 known: dict | None = None) -> np.ndarray:
     """The states [T] of ``joint`` on every frame: 0 before the part moved (``moved`` [T]
     False); on the moved frames the appearance costs of ``appearance_steps`` states over
     ``half`` either side of rest (``coarse`` crop), all frames chosen together with a
     smoothness term of ``appearance_smooth`` per coarse spacing squared between neighbours
     (a frame whose part is hidden takes its neighbours' course), then each refined on the
     ``fine`` crop within a coarse spacing. A frame in ``pinned`` ({frame: state}, from
-    tracks) keeps that state, and the chain passes through it."""
+    tracks) keeps that state, and the chain passes through it; a frame in ``known``
+    ({frame: [appearance_steps] costs}) has its coarse costs already."""
     from arthoi.stage1.joint import _chain_minimum
 
     T = coarse.num_frames
@@ -479,6 +499,8 @@ def chain_states(coarse: MotionData, fine: MotionData, coarse_layers: Layers,
     for t in ids:
         if int(t) in pinned:
             cand[t], unary[t] = pinned[int(t)], 0.0
+        elif known and int(t) in known:
+            unary[t] = known[int(t)]
         else:
             unary[t] = frame_costs(coarse, coarse_layers, joint, int(t), grid)
     states = cand[np.arange(T), _chain_minimum(cand, unary, c.appearance_smooth / spacing ** 2)]

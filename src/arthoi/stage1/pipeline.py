@@ -18,7 +18,9 @@ and the :class:`~arthoi.perception.observe.Observations`; it never reads ``gt/``
 9. the mesh's rigid units relabelled moving or static as the frames prefer at the joint's
    states (``stage1.part_search.relabel_pieces``);
 10. when the tracks cannot find the moving part (steps 1 and 4 refuse), the frames'
-   appearance is searched for it over the mesh's rigid units (``stage1.part_search``).
+   appearance is searched for it over the mesh's rigid units (``stage1.part_search``);
+11. the states kept where the moving part does not pass into the static part
+   (``stage1.limits``).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from arthoi.stage1.joint import (ArticulationError, Joint, refine_joint, search_
                                  select_joint, track_error_px, track_states)
 from arthoi.stage1.labels import (LabelVotes, binding_pairs, group_by_components,
                                   track_hypothesis_votes, vote_labels)
+from arthoi.stage1.limits import bound_states
 from arthoi.stage1.motion import (FrameMotion, keep_tracks, prepare, solve_frames,
                                   track_residuals)
 from arthoi.stage1.segment import (classify_tracks, hide_behind_person, moved_frames,
@@ -261,6 +264,9 @@ def _from_appearance(scene: Scene, obs, g, mesh, c, timings: dict, refusal: str,
                                  f"{tr['error_px']:.2f} px, at most {c.search_track_px} "
                                  f"needed") + ")")
     reason = refusal.split(": ", 1)[-1]
+    bound = {}
+    if c.state_bound:
+        joint, bound = bound_states(joint, mesh, g.means, labels, c)
     evidence = {"type": joint.type, "whole_object_moves": False, "appearance_search": ev,
                 "max_rotation_deg": float(np.degrees(np.abs(joint.states).max()))
                 if joint.type == "revolute" else 0.0,
@@ -277,6 +283,8 @@ def _from_appearance(scene: Scene, obs, g, mesh, c, timings: dict, refusal: str,
                                 f"{ev['explained']:.3f} of the change)")
                              + f" reprojects its moving tracks within "
                              f"{ev['tracks']['error_px']:.2f} px")}
+    if bound:
+        evidence["state_bound"] = bound
     T = len(obs.frames)
     motion = FrameMotion(np.zeros((T, 6)), joint.poses, [])
     stats = {**stats, "moving_gaussians": int(labels.sum()), "gaussians": len(g),
@@ -464,6 +472,9 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
                     g, pieces, labels, joint, moved, cam, obs.frames, hm, obs.object_mask, c,
                     view)
                 lap("relabel_pieces")
+        if c.state_bound and joint.type != "free":
+            joint, evidence["state_bound"] = bound_states(joint, mesh, g.means, labels, c)
+            lap("state_bound")
     stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),
              "unexplained_tracks": n_outliers, "tracks_on_part": on_part,
              "later_tracks": n_later,
