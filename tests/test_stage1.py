@@ -1168,7 +1168,7 @@ def test_bound_states_clamps_a_slide_at_the_wall_and_needs_a_mesh():
     c = Stage1Config()
     out, ev = bound_states(j, mesh, means, labels, c)
     lo = ev["range"][0]
-    assert -0.0135 <= lo <= -0.0125 and ev["range"][1] == np.inf
+    assert -0.0135 <= lo <= -0.0125 and ev["range"][1] is None
     np.testing.assert_allclose(out.states, np.maximum(s, lo))
     assert ev["frames_changed"] == 2
     np.testing.assert_allclose(out.poses[3][:3, 3], [0.0, lo, 0.0], atol=1e-12)

@@ -852,9 +852,9 @@ class Stage1Config:
                 or not 0 <= self.bound_outer < 1 \
                 or not self.bound_step_deg > 0 or not self.bound_step_m > 0 \
                 or self.bound_points < 1:
-            raise ArthoiError("stage1.bound_margin_m must be >= 0, bound_max_share and bound_outer in "
-                              "[0, 1), "
-                              "bound_step_deg and bound_step_m > 0 and bound_points >= 1")
+            raise ArthoiError("stage1.bound_margin_m must be >= 0, bound_max_share and "
+                              "bound_outer in [0, 1), bound_step_deg and bound_step_m > 0 and "
+                              "bound_points >= 1")
         for name in ("appearance_smooth", "appearance_reach", "appearance_min_std",
                      "appearance_margin", "appearance_min_explained",
                      "appearance_track_margin_px"):

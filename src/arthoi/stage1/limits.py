@@ -51,7 +51,7 @@ def free_range(static_mesh, points: np.ndarray, joint: Joint, c: Stage1Config
     moving part's points [N, 3] do not pass into ``static_mesh``, searched from rest up to
     the furthest state the joint reaches each way (steps of ``bound_step_deg`` /
     ``bound_step_m``, then bisection to a sixty-fourth of a step). Returns (range,
-    evidence)."""
+    evidence: the share buried at rest and the range, None where unbounded)."""
     rest = float(buried_share(static_mesh, points, joint, np.zeros(1), c.bound_margin_m)[0])
     step = np.deg2rad(c.bound_step_deg) if joint.type == "revolute" else c.bound_step_m
 
@@ -74,16 +74,18 @@ def free_range(static_mesh, points: np.ndarray, joint: Joint, c: Stage1Config
             m = 0.5 * (a + b)
             a, b = (m, b) if free(np.array([m]))[0] else (a, m)
         bounds[k] = float(a)
+    # JSON has no infinity: an unbounded side is null in the evidence.
     return (bounds[0], bounds[1]), {"rest_buried_share": rest,
-                                    "range": [float(bounds[0]), float(bounds[1])]}
+                                    "range": [b if np.isfinite(b) else None for b in bounds]}
 
 
 def bound_states(joint: Joint, mesh, means: np.ndarray, labels: np.ndarray,
                  c: Stage1Config) -> tuple[Joint, dict]:
     """``joint`` (revolute or prismatic) with its states clamped to the :func:`free_range` of
-    its moving part (the Gaussians ``labels`` [N] of ``means`` [N, 3], world; of a hinged part
-    the outer ones) against the rest of ``mesh``; the evidence says the range and how many frames it changed. Without a mesh,
-    a static or a moving part, the joint is returned as it is."""
+    its moving part (the Gaussians ``labels`` [N] of ``means`` [N, 3], world; of a hinged
+    part the outer ones) against the rest of ``mesh``; the evidence gives the range and how
+    many frames it changed. Without a mesh, a static or a moving part, or with
+    ``state_bound`` off, the joint is returned as it is."""
     from arthoi.export.articulated import split_mesh
 
     if mesh is None or not c.state_bound or joint.type not in ("revolute", "prismatic"):

@@ -264,9 +264,7 @@ def _from_appearance(scene: Scene, obs, g, mesh, c, timings: dict, refusal: str,
                                  f"{tr['error_px']:.2f} px, at most {c.search_track_px} "
                                  f"needed") + ")")
     reason = refusal.split(": ", 1)[-1]
-    bound = {}
-    if c.state_bound:
-        joint, bound = bound_states(joint, mesh, g.means, labels, c)
+    joint, bound = bound_states(joint, mesh, g.means, labels, c)
     evidence = {"type": joint.type, "whole_object_moves": False, "appearance_search": ev,
                 "max_rotation_deg": float(np.degrees(np.abs(joint.states).max()))
                 if joint.type == "revolute" else 0.0,
@@ -283,8 +281,7 @@ def _from_appearance(scene: Scene, obs, g, mesh, c, timings: dict, refusal: str,
                                 f"{ev['explained']:.3f} of the change)")
                              + f" reprojects its moving tracks within "
                              f"{ev['tracks']['error_px']:.2f} px")}
-    if bound:
-        evidence["state_bound"] = bound
+    evidence["state_bound"] = bound
     T = len(obs.frames)
     motion = FrameMotion(np.zeros((T, 6)), joint.poses, [])
     stats = {**stats, "moving_gaussians": int(labels.sum()), "gaussians": len(g),
@@ -472,9 +469,8 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
                     g, pieces, labels, joint, moved, cam, obs.frames, hm, obs.object_mask, c,
                     view)
                 lap("relabel_pieces")
-        if c.state_bound and joint.type != "free":
-            joint, evidence["state_bound"] = bound_states(joint, mesh, g.means, labels, c)
-            lap("state_bound")
+        joint, evidence["state_bound"] = bound_states(joint, mesh, g.means, labels, c)
+        lap("state_bound")
     stats = {"object_tracks": n_obj, "dynamic_tracks": n_dyn, "lifted_tracks": int(ok.sum()),
              "unexplained_tracks": n_outliers, "tracks_on_part": on_part,
              "later_tracks": n_later,
