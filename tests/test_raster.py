@@ -381,3 +381,31 @@ def test_extra_features_composite_like_colour():
     assert m.grad.abs().sum() > 0
     with pytest.raises(ShapeError):
         rasterize_gaussians(**sc, features=feats[:-1])
+
+
+def test_peak_memory_sees_a_block_s_allocation_nested_or_sampled(monkeypatch):
+    """200 MB touched and freed inside a block is its peak, though the block ends below it;
+    an inner block sees only its own 100 MB, the outer block both; the sampling fallback
+    sees an allocation held for 0.2 s."""
+    import time
+
+    import numpy as np
+
+    import arthoi.bench.memory as memory
+
+    def touch(mb):
+        return np.ones(mb * 2 ** 20 // 8)
+
+    with memory.peak_memory() as outer:
+        a = touch(200)
+        del a
+        with memory.peak_memory() as inner:
+            b = touch(100)
+            del b
+    assert 190 <= outer["delta_mb"] < 400 and 90 <= inner["delta_mb"] < 190
+    monkeypatch.setattr(memory, "_reset_kernel_peak", lambda: False)
+    with memory.peak_memory() as sampled:
+        a = touch(200)
+        time.sleep(0.2)
+        del a
+    assert 190 <= sampled["delta_mb"] < 400
