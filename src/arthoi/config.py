@@ -469,8 +469,8 @@ class Stage1Config:
     """torch CPU threads during Stage I. Fixed, so the machine's core count does not change
     the result (float sums in the rasteriser and the solvers depend on the thread count); 0
     leaves torch's setting (faster on many cores). Two: the appearance check's batched
-    renders run 1.3-1.5x faster than on one (laptop_1's Stage I 158 s vs 200 s on this
-    2-core machine); with two processes sharing two cores, give each one."""
+    renders run 1.3-1.5x faster than on one on a 2-core machine; with two processes sharing
+    two cores, give each one."""
 
     tau_f: float = 0.02
     """A track is dynamic when its largest displacement from its first visible position,
