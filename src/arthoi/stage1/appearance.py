@@ -399,12 +399,17 @@ class Scorer:
         """The coarse search's states of ``j``: ``appearance_steps`` over its whole range."""
         return np.linspace(-self.span(j), self.span(j), self.config.appearance_steps)
 
+    def _known(self, j: Joint) -> dict[int, np.ndarray]:
+        """{frame: coarse grid costs} computed so far for ``j`` (the object itself, not an
+        equal joint, nor a later one given the same id)."""
+        if id(j) not in self._grid_costs or self._grid_costs[id(j)][0] is not j:
+            self._grid_costs[id(j)] = (j, {})
+        return self._grid_costs[id(j)][1]
+
     def grid_costs(self, j: Joint, t: int) -> np.ndarray:
         """The coarse crop's appearance loss at frame t over :meth:`grid` (kept per joint, so
         the chain through every frame reuses the ranking's)."""
-        if id(j) not in self._grid_costs or self._grid_costs[id(j)][0] is not j:
-            self._grid_costs[id(j)] = (j, {})
-        known = self._grid_costs[id(j)][1]
+        known = self._known(j)
         if t not in known:
             known[t] = frame_costs(self.coarse, self.layers[id(self.coarse)], j, t, self.grid(j))
         return known[t]
@@ -466,11 +471,9 @@ class Scorer:
 
     def chained(self, j: Joint, moved: np.ndarray, pinned: dict | None = None) -> Joint:
         """``j`` with its states on every frame (:func:`chain_states`)."""
-        known = self._grid_costs[id(j)][1] if id(j) in self._grid_costs \
-            and self._grid_costs[id(j)][0] is j else {}
         return with_states(j, chain_states(self.coarse, self.fine, self.layers[id(self.coarse)],
                                            self.layers[id(self.fine)], j, moved,
-                                           self.span(j), self.config, pinned, known))
+                                           self.span(j), self.config, pinned, self._known(j)))
 
 
 def chain_states(coarse: MotionData, fine: MotionData, coarse_layers: Layers,

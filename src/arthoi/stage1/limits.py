@@ -22,15 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from arthoi.config import Stage1Config
-from arthoi.geometry.transforms import prismatic_pose, revolute_pose
 from arthoi.stage1.joint import Joint, with_states
-
-
-def part_poses(joint: Joint, states: np.ndarray) -> np.ndarray:
-    """[K, 4, 4] poses of the joint's moving part at the states [K] (world frame)."""
-    if joint.type == "revolute":
-        return np.stack([revolute_pose(joint.axis, joint.pivot, s) for s in states])
-    return np.stack([prismatic_pose(joint.axis, s) for s in states])
 
 
 def buried_share(static_mesh, points: np.ndarray, joint: Joint, states: np.ndarray,
@@ -39,7 +31,7 @@ def buried_share(static_mesh, points: np.ndarray, joint: Joint, states: np.ndarr
     (m) inside ``static_mesh`` with the part at each state of ``states`` [K]."""
     from arthoi.stage2.sdf import mesh_signed_distance
 
-    P = part_poses(joint, np.atleast_1d(states))
+    P = with_states(joint, np.atleast_1d(states)).poses
     moved = np.einsum("kij,nj->kni", P[:, :3, :3], points) + P[:, None, :3, 3]
     d = mesh_signed_distance(static_mesh.vertices, static_mesh.faces, moved.reshape(-1, 3))
     return (d.reshape(len(P), len(points)) < -margin).mean(1)
@@ -106,4 +98,4 @@ def bound_states(joint: Joint, mesh, means: np.ndarray, labels: np.ndarray,
     return (with_states(joint, states) if changed else joint), ev
 
 
-__all__ = ["bound_states", "buried_share", "free_range", "part_poses"]
+__all__ = ["bound_states", "buried_share", "free_range"]
