@@ -409,3 +409,84 @@ def test_peak_memory_sees_a_block_s_allocation_nested_or_sampled(monkeypatch):
         time.sleep(0.2)
         del a
     assert 190 <= sampled["delta_mb"] < 400
+
+
+def _cov(quats, scales):
+    from arthoi.render.gaussians import quat_to_rotmat
+
+    R = quat_to_rotmat(quats.double())
+    return R @ torch.diag_embed(scales.double() ** 2) @ R.transpose(1, 2)
+
+
+def test_merge_gaussians_matches_the_mixture_moments():
+    from arthoi.render.lod import merge_gaussians
+
+    torch.manual_seed(0)
+    means = torch.tensor([[0.001, 0.002, 0.003], [0.004, 0.001, 0.002], [0.5, 0.5, 0.5]])
+    quats = torch.nn.functional.normalize(torch.randn(3, 4), dim=-1)
+    scales = torch.tensor([[0.002, 0.003, 0.0002], [0.001, 0.004, 0.0001], [0.01, 0.02, 0.03]])
+    quats[1] = quats[0]  # the same thinnest axis, so the first two share a group
+    opac = torch.tensor([0.9, 0.5, 0.7])
+    cols = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.2, 0.2, 0.2]])
+    out = merge_gaussians(means, quats, scales, opac, cols, voxel=0.01)
+    assert len(out["means"]) == 2
+    k = int(torch.argmin(out["means"].norm(dim=1)))  # the merged pair
+    w = opac[:2].double() * torch.tensor([0.002 * 0.003, 0.001 * 0.004]).double()
+    w = w / w.sum()
+    mu = (w[:, None] * means[:2].double()).sum(0)
+    d = means[:2].double() - mu
+    cov = (w[:, None, None] * (_cov(quats[:2], scales[:2])
+                               + d[:, :, None] * d[:, None, :])).sum(0)
+    assert torch.allclose(out["means"][k].double(), mu, atol=1e-7)
+    assert torch.allclose(_cov(out["quats"][k:k + 1], out["scales"][k:k + 1])[0], cov,
+                          rtol=1e-4, atol=1e-11)
+    assert torch.allclose(out["colors"][k].double(), (w[:, None] * cols[:2].double()).sum(0),
+                          atol=1e-6)
+    assert out["opacities"][k] == pytest.approx(0.9)
+    # a lone Gaussian comes back as itself (the quaternion convention round-trips)
+    j = 1 - k
+    assert torch.allclose(_cov(out["quats"][j:j + 1], out["scales"][j:j + 1])[0],
+                          _cov(quats[2:], scales[2:])[0], rtol=1e-5, atol=1e-12)
+    assert out["opacities"][j] == pytest.approx(0.7)
+
+
+def test_merged_surface_renders_like_the_full_set():
+    """A tilted 40 cm textured square of 2.5 mm splats 5 mm apart, seen with 7 mm pixels:
+    merged per pixel-wide voxel it renders nearly the same image, twice as close to it as
+    keeping one Gaussian per voxel."""
+    import roma
+
+    from arthoi.render.lod import merge_gaussians
+
+    n = 80
+    g = (torch.arange(n) + 0.5) / n * 0.4 - 0.2
+    y, x = (v.reshape(-1) for v in torch.meshgrid(g, g, indexing="ij"))
+    means = torch.stack([x, y, 0.3 * x + 0.1 * y], -1)
+    quats = roma.rotmat_to_unitquat(roma.rotvec_to_rotmat(
+        torch.tensor([0.1, -0.3, 0.0]).expand(n * n, 3)))[:, [3, 0, 1, 2]]
+    scales = torch.tensor([[0.0025, 0.0025, 0.0005]]).repeat(n * n, 1)
+    opac = torch.full((n * n,), 0.95)
+    cols = torch.stack([0.5 + 0.5 * torch.sin(20 * x), 0.5 + 0.5 * torch.cos(15 * y),
+                        torch.full((n * n,), 0.3)], -1)
+    K = torch.tensor([[70.0, 0, 32], [0, 70.0, 32], [0, 0, 1]])
+    T = torch.eye(4)
+    T[2, 3] = 0.5
+    voxel = 0.5 / 70.0
+
+    def err(m):
+        r = rasterize_gaussians(m["means"], m["quats"], m["scales"], m["opacities"],
+                                m["colors"], K, T, 64, 64)
+        inside = full.alpha > 0.5
+        return (r.alpha - full.alpha).abs().mean(), (r.rgb - full.rgb)[inside].abs().mean()
+
+    full = rasterize_gaussians(means, quats, scales, opac, cols, K, T, 64, 64)
+    m = merge_gaussians(means, quats, scales, opac, cols, voxel)
+    assert len(m["means"]) < 0.6 * n * n
+    _, group = torch.unique(torch.floor(means / voxel).long(), dim=0, return_inverse=True)
+    one = torch.zeros(int(group.max()) + 1, dtype=torch.long).scatter_reduce_(
+        0, group, torch.arange(n * n), "amin", include_self=False)
+    kept = dict(means=means[one], quats=quats[one], scales=scales[one], opacities=opac[one],
+                colors=cols[one])
+    (ea, ec), (da, dc) = err(m), err(kept)
+    assert ea < 0.03 and ec < 0.02
+    assert ea < 0.6 * da and ec < 0.6 * dc

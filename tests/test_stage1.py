@@ -891,7 +891,8 @@ def test_appearance_check_replaces_a_wrong_joint_with_the_hinge_the_frames_show(
     sc = Scorer(*views, check_frames(moved, 6))
     win = sc.rank(candidate_joints(g.means, g.means[labels], T))[1][0][1]
     assert set(sc._grid_costs[id(win)][1]) == set(sc.frames.tolist())
-    fresh = chain_states(views[0], fine, sc.layers[id(views[0])], sc.layers[id(fine)], win,
+    assert len(sc.coarse.moving["means"]) < len(views[0].moving["means"])  # merged
+    fresh = chain_states(sc.coarse, fine, sc.layers[id(sc.coarse)], sc.layers[id(fine)], win,
                          moved, sc.span(win), fine.config)
     np.testing.assert_array_equal(sc.chained(win, moved).states, fresh)
 

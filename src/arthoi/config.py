@@ -675,7 +675,7 @@ class Stage1Config:
     state_search_m: float = 0.03
     """...or this (slides, metres)."""
     appearance_check: bool = True
-    """After the state search, compare the fitted joint with the hinges along the moving
+    """After the joint's refinement (before the state search), compare the fitted joint with the hinges along the moving
     part's box edges and the slides along its box axes by how well each, at its best state,
     renders the moved frames (shading-invariant local NCC; ``stage1.appearance``)."""
     appearance_frames: int = 6
@@ -690,6 +690,12 @@ class Stage1Config:
     appearance_max_side: int = 128
     """Longest side (px) of the crop the check decides on; every candidate's whole range is
     searched first on a crop of half that side."""
+    appearance_merge_px: float = 0.5
+    """On the coarse crop the moving part is rendered at a coarser level of detail: its
+    Gaussians merged per voxel this many of that crop's pixels wide at the part's median
+    depth (``render.lod``; 0: off). Sub-pixel splats barely change a 64-px image (laptop_1's
+    lid: 14 505 Gaussians to 3 523, the coarse costs correlated >= 0.987 with the full set's,
+    3.4x faster); the finer crop, which decides, keeps every Gaussian."""
     appearance_finalists: int = 3
     """Candidates searched again on the finer crop."""
     appearance_screen: int = 8
@@ -805,7 +811,8 @@ class Stage1Config:
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage1.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_rec", "w_binding", "w_tracks", "w_smooth", "w_coupling_body",
-                     "w_coupling_prior", "w_coupling_contact", "coupling_contact_margin_px"):
+                     "w_coupling_prior", "w_coupling_contact", "coupling_contact_margin_px",
+                     "appearance_merge_px"):
             if getattr(self, name) < 0:
                 raise ArthoiError(f"stage1.{name} must be >= 0, got {getattr(self, name)}")
         if self.pnp_min_tracks < 4:

@@ -70,6 +70,24 @@ def _render_layer(data: MotionData, part: dict, P: torch.Tensor | None = None):
     return tuple(x[0] for x in out) if P is None else out
 
 
+def coarser(data: MotionData, merge_px: float) -> MotionData:
+    """``data`` with its moving part at a coarser level of detail: its Gaussians merged
+    (:func:`arthoi.render.lod.merge_gaussians`) per voxel ``merge_px`` of the crop's pixels
+    wide at the part's median camera depth (0 or no part: ``data`` itself)."""
+    import dataclasses
+
+    from arthoi.render.lod import merge_gaussians
+
+    part = data.moving
+    if merge_px <= 0 or len(part["means"]) == 0:
+        return data
+    z = part["means"] @ data.T_cw[2, :3] + data.T_cw[2, 3]
+    voxel = merge_px * float(z.median().clamp_min(1e-3)) / float(data.K[0, 0])
+    return dataclasses.replace(data, moving={**part, **merge_gaussians(
+        part["means"], part["quats"], part["scales"], part["opacities"], part["colors"],
+        voxel)})
+
+
 def static_layer(data: MotionData, blur: int = 1) -> Layers:
     with torch.no_grad():
         return Layers(*_render_layer(data, data.static), blur=blur)
@@ -384,10 +402,12 @@ def candidate_evidence(final: list) -> list[dict]:
 class Scorer:
     """Candidate joints scored on ``frames`` of a (``coarse``, ``fine``) pair of crops: each
     by the change it explains, the mean over the frames of how much its best state lowers
-    the appearance loss below the part's at rest."""
+    the appearance loss below the part's at rest. The coarse crop renders the moving part
+    :func:`coarser` (``appearance_merge_px``), its rest state too."""
 
     def __init__(self, coarse: MotionData, fine: MotionData, frames: np.ndarray):
         c = fine.config
+        coarse = coarser(coarse, c.appearance_merge_px)
         self.coarse, self.fine, self.frames, self.config = coarse, fine, frames, c
         self.layers = {id(d): static_layer(d, c.appearance_blur) for d in (coarse, fine)}
         eye = torch.eye(4)[None]
@@ -522,5 +542,6 @@ def frame_costs_at(data: MotionData, layers: Layers, joint: Joint,
 
 
 __all__ = ["Layers", "Scorer", "appearance_data", "appearance_losses", "best_states",
-           "candidate_joints", "chain_states", "check_joint", "local_ncc", "part_box_points",
+           "candidate_joints", "chain_states", "check_joint", "coarser", "local_ncc",
+           "part_box_points",
            "relabelled", "static_layer"]

@@ -11,10 +11,10 @@ and the :class:`~arthoi.perception.observe.Observations`; it never reads ``gt/``
    aware), made consistent over the mesh's rigid pieces;
 5. the quasi-static binding pairs; the per-frame motion with every loss;
 6. the joint chosen from the per-frame motion, then re-optimised in its own parameters;
-7. each frame's state searched along the joint;
-8. the joint checked against the frames' appearance (``stage1.appearance``): a hinge on an
+7. the joint checked against the frames' appearance (``stage1.appearance``): a hinge on an
    edge of the part's box or a slide along one of its axes that explains the video clearly
    better replaces it;
+8. each frame's state searched along the joint kept;
 9. the mesh's rigid units relabelled moving or static as the frames prefer at the joint's
    states (``stage1.part_search.relabel_pieces``);
 10. when the tracks cannot find the moving part (steps 1 and 4 refuse), the frames'
@@ -212,9 +212,9 @@ def _load_mesh(scene: Scene):
 
 def _check_appearance(g, labels, mesh, scene: Scene, obs, moved, joint, data, c):
     """docs/stage1.md step 9 (``stage1.appearance``): the joint the frames' appearance
-    prefers among the fitted one and the part's box-edge hinges and box-axis slides; a
-    replacement gets its states searched again with every loss. Returns (joint, evidence,
-    the check's full-scale view, which step 10 reuses)."""
+    prefers among the fitted one and the part's box-edge hinges and box-axis slides (a
+    replacement with its states chained over the frames). Returns (joint, evidence, the
+    check's full-scale view, which step 10 reuses)."""
     from arthoi.stage1.appearance import appearance_data, check_joint, part_box_points
     from arthoi.stage1.labels import piece_ids
 
@@ -233,7 +233,7 @@ def _check_appearance(g, labels, mesh, scene: Scene, obs, moved, joint, data, c)
     evidence["replaced_joint"] = {"type": joint.type, "axis": joint.axis.tolist(),
                                   "pivot": joint.pivot.tolist(),
                                   "states": joint.states.tolist()}
-    return search_states(data, alt, moved), evidence, views[1]
+    return alt, evidence, views[1]
 
 
 def _from_appearance(scene: Scene, obs, g, mesh, c, timings: dict, refusal: str,
@@ -453,13 +453,15 @@ def _reconstruct(scene: Scene, obs, cfg: Config) -> Stage1Result:
     joint = refine_joint(data, joint, moved, coupling, motion.coupled)
     lap("joint")
     if coupling is None:  # the single-stage baseline keeps its coupled states
-        joint = search_states(data, joint, moved)
-        lap("state_search")
         view = None
         if c.appearance_check and joint.type != "free" and moved.any():
+            # Before the state search, which then runs once, on the joint kept: the check
+            # searches the fitted joint's states on the frames itself.
             joint, evidence["appearance"], view = _check_appearance(
                 g, labels, mesh, scene, obs, moved, joint, data, c)
             lap("appearance_check")
+        joint = search_states(data, joint, moved)
+        lap("state_search")
         if c.relabel_pieces and joint.type != "free" and moved.any():
             from arthoi.stage1.part_search import mesh_parts, relabel_pieces
 
