@@ -675,9 +675,10 @@ class Stage1Config:
     state_search_m: float = 0.03
     """...or this (slides, metres)."""
     appearance_check: bool = True
-    """After the joint's refinement (before the state search), compare the fitted joint with the hinges along the moving
-    part's box edges and the slides along its box axes by how well each, at its best state,
-    renders the moved frames (shading-invariant local NCC; ``stage1.appearance``)."""
+    """After the joint's refinement (before the state search), compare the fitted joint with
+    the hinges along the moving part's box edges and the slides along its box axes by how
+    well each, at its best state, renders the moved frames (shading-invariant local NCC;
+    ``stage1.appearance``)."""
     appearance_frames: int = 6
     """Moved frames the check renders (evenly spread)."""
     appearance_steps: int = 25

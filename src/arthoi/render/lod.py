@@ -5,9 +5,9 @@ sub-pixel Gaussians cost binning and compositing work without changing the image
 voxel's Gaussians, grouped also by the world axis their thinnest direction is closest to (a
 slab's face and its edge stay apart), become one Gaussian whose mean and covariance are the
 weighted mixture's (moment matching), weights opacity x footprint area (the product of the two
-larger scales). Its colour is the weighted mean, its opacity the group's largest (overlapping
-splats of a surface are each nearly opaque; their union is no more opaque than the most
-opaque of them, and the merged footprint spans their union).
+larger scales). Its colour is the weighted mean, its opacity the group's largest: a
+surface's splats lie mostly side by side, and the merged footprint spans them at their own
+opacity, not at that of their stack.
 """
 
 from __future__ import annotations

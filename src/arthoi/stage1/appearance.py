@@ -158,8 +158,9 @@ def appearance_data(g, labels: np.ndarray, camera, frames: np.ndarray,
                     human_masks: np.ndarray, object_mask: np.ndarray, moved: np.ndarray,
                     config: Stage1Config, scale: float = 1.0) -> MotionData:
     """The :class:`MotionData` the check renders with (no tracks, no part masks), on a crop
-    of at most ``scale`` x ``appearance_max_side`` px around the object grown by ``appearance_reach``
-    of its image size on the moved frames (where a candidate may put the part). Its
+    of at most ``scale`` x ``appearance_max_side`` px around the object grown by
+    ``appearance_reach`` of its image size on the moved frames (where a candidate may put
+    the part). Its
     background is the frames before anything moved (``moved`` [T] False), off the object
     and the person: a wrong candidate is then also charged where the video shows background
     and it shows the part. frames [T, H, W, 3] uint8; masks [T, H, W] / [H, W] bool."""
@@ -543,5 +544,4 @@ def frame_costs_at(data: MotionData, layers: Layers, joint: Joint,
 
 __all__ = ["Layers", "Scorer", "appearance_data", "appearance_losses", "best_states",
            "candidate_joints", "chain_states", "check_joint", "coarser", "local_ncc",
-           "part_box_points",
-           "relabelled", "static_layer"]
+           "part_box_points", "relabelled", "static_layer"]
