@@ -27,7 +27,7 @@ def merge_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tens
     out = dict(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors)
     if voxel <= 0 or len(means) == 0:
         return out
-    import roma
+    from arthoi.geometry.transforms import quat_from_matrix
 
     dt = means.dtype
     m, s, o = means.double(), scales.double(), opacities.double()
@@ -51,7 +51,7 @@ def merge_gaussians(means: torch.Tensor, quats: torch.Tensor, scales: torch.Tens
     op = torch.zeros(M, dtype=o.dtype).scatter_reduce_(0, group, o, "amax", include_self=False)
     var, V = torch.linalg.eigh(cov)
     V = V * torch.where(torch.linalg.det(V) < 0, -1.0, 1.0)[:, None, None]  # a rotation
-    q = roma.rotmat_to_unitquat(V)[:, [3, 0, 1, 2]]  # roma's x y z w -> w x y z
+    q = torch.as_tensor(quat_from_matrix(V.numpy()))
     return dict(means=mu.to(dt), quats=q.to(dt), scales=var.clamp_min(1e-12).sqrt().to(dt),
                 opacities=op.to(dt), colors=col.to(colors.dtype))
 

@@ -160,10 +160,10 @@ def appearance_data(g, labels: np.ndarray, camera, frames: np.ndarray,
     """The :class:`MotionData` the check renders with (no tracks, no part masks), on a crop
     of at most ``scale`` x ``appearance_max_side`` px around the object grown by
     ``appearance_reach`` of its image size on the moved frames (where a candidate may put
-    the part). Its
-    background is the frames before anything moved (``moved`` [T] False), off the object
-    and the person: a wrong candidate is then also charged where the video shows background
-    and it shows the part. frames [T, H, W, 3] uint8; masks [T, H, W] / [H, W] bool."""
+    the part). Its background is the frames before anything moved (``moved`` [T] False), off
+    the object and the person: a wrong candidate is then also charged where the video shows
+    background and it shows the part. frames [T, H, W, 3] uint8; masks [T, H, W] / [H, W]
+    bool."""
     import copy
 
     import cv2
