@@ -387,6 +387,7 @@ def test_peak_memory_sees_a_block_s_allocation_nested_or_sampled(monkeypatch):
     """200 MB touched and freed inside a block is its peak, though the block ends below it;
     an inner block sees only its own 100 MB, the outer block both; the sampling fallback
     sees an allocation held for 0.2 s."""
+    import mmap
     import time
 
     import numpy as np
@@ -394,20 +395,22 @@ def test_peak_memory_sees_a_block_s_allocation_nested_or_sampled(monkeypatch):
     import arthoi.bench.memory as memory
 
     def touch(mb):
-        return np.ones(mb * 2 ** 20 // 8)
+        # Fresh pages from the kernel each time (a malloc could reuse resident memory that
+        # an earlier test freed, and the resident size would not grow).
+        m = mmap.mmap(-1, mb * 2 ** 20)
+        np.frombuffer(m, np.uint8)[::4096] = 1
+        return m
 
     with memory.peak_memory() as outer:
-        a = touch(200)
-        del a
+        touch(200).close()
         with memory.peak_memory() as inner:
-            b = touch(100)
-            del b
+            touch(100).close()
     assert 190 <= outer["delta_mb"] < 400 and 90 <= inner["delta_mb"] < 190
     monkeypatch.setattr(memory, "_reset_kernel_peak", lambda: False)
     with memory.peak_memory() as sampled:
         a = touch(200)
         time.sleep(0.2)
-        del a
+        a.close()
     assert 190 <= sampled["delta_mb"] < 400
 
 
