@@ -647,3 +647,13 @@ def test_hands_deep_in_the_object_are_turned_out_at_the_wrist():
             * Rotation.from_rotvec(p.body_pose[0, wrist - 1].double().numpy())).as_rotvec()
     assert np.abs(turn).max() <= np.radians(cfg.turn_hands_max_deg) + 1e-6
     assert np.linalg.norm(turn) > np.radians(10)
+
+
+def test_mpjpe_better_counts_scenes_below_their_initial_motion():
+    from arthoi.bench.stage2 import mpjpe_better
+
+    rows = [("a", {"mpjpe_cm": 5.0, "initial_mpjpe_cm": 6.0}),
+            ("b", {"mpjpe_cm": 6.0, "initial_mpjpe_cm": 6.0}),  # a tie is not better
+            ("c", {"mpjpe_cm": 7.0, "initial_mpjpe_cm": 6.5}),
+            ("d", {"error": "stage I: no motion"})]  # refused: counts in neither
+    assert mpjpe_better(rows) == {"better": 1, "scenes": 3, "worse": ["b", "c"]}

@@ -120,6 +120,17 @@ def evaluate(ref: Reference, scene, obs, stage1, config, body, inputs=None) -> d
     return m
 
 
+def mpjpe_better(rows: list[tuple[str, dict]]) -> dict:
+    """Issue 6's per-scene criterion over a variant's rows (name, metrics): the scenes whose
+    MPJPE is below the initial motion's (``better``) and those that are not (``worse``,
+    a tie included); rows without both figures (Stage I refused) count in neither."""
+    both = [(n, m) for n, m in rows
+            if m.get("mpjpe_cm") is not None and m.get("initial_mpjpe_cm") is not None]
+    return {"better": sum(m["mpjpe_cm"] < m["initial_mpjpe_cm"] for _, m in both),
+            "scenes": len(both),
+            "worse": [n for n, m in both if not m["mpjpe_cm"] < m["initial_mpjpe_cm"]]}
+
+
 def evaluate_joint_optimisation(ref: Reference, scene_dir: Path, scene, obs, config,
                                 body) -> dict:
     """The single-stage baseline: Stage I with the human coupled in; the body is the initial
@@ -226,13 +237,19 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
                 f" s1 rot {m.get('rotation_error_deg') or float('nan'):.2f}")
     lines = []
     for v in names:
-        lines += _table(v, results[v], _COLS) + [""]
+        lines += _table(v, results[v], _COLS)
+        if v in variants:
+            b = mpjpe_better(results[v])
+            lines.append(f"MPJPE below the initial motion's in {b['better']} of {b['scenes']}"
+                         + (f" (not: {', '.join(b['worse'])})" if b["worse"] else ""))
+        lines.append("")
     log("\n".join(lines))
     if json_path:
         from arthoi.io import write_json
 
         write_json(json_path, {"suite": suite_name, "object": object_source,
                                "config": (config or Config()).to_dict(), "variants": {
-            v: {"scenes": {n: m for n, m in rows}, "summary": summarise(rows, _COLS)}
+            v: {"scenes": {n: m for n, m in rows}, "summary": summarise(rows, _COLS)
+                | ({"mpjpe_better": mpjpe_better(rows)} if v in variants else {})}
             for v, rows in results.items()}})
     return 0
