@@ -121,9 +121,10 @@ def evaluate(ref: Reference, scene, obs, stage1, config, body, inputs=None) -> d
 
 
 def mpjpe_better(rows: list[tuple[str, dict]]) -> dict:
-    """Issue 6's per-scene criterion over a variant's rows (name, metrics): the scenes whose
-    MPJPE is below the initial motion's (``better``) and those that are not (``worse``,
-    a tie included); rows without both figures (Stage I refused) count in neither."""
+    """Whether the refinement improved on its start, scene by scene, over a variant's rows
+    (name, metrics): the scenes whose MPJPE is below the initial motion's (``better``) and
+    those that are not (``worse``, a tie included); rows without both figures (Stage I
+    refused) count in neither."""
     both = [(n, m) for n, m in rows
             if m.get("mpjpe_cm") is not None and m.get("initial_mpjpe_cm") is not None]
     return {"better": sum(m["mpjpe_cm"] < m["initial_mpjpe_cm"] for _, m in both),
