@@ -127,9 +127,8 @@ def mpjpe_better(rows: list[tuple[str, dict]]) -> dict:
     refused) count in neither."""
     both = [(n, m) for n, m in rows
             if m.get("mpjpe_cm") is not None and m.get("initial_mpjpe_cm") is not None]
-    return {"better": sum(m["mpjpe_cm"] < m["initial_mpjpe_cm"] for _, m in both),
-            "scenes": len(both),
-            "worse": [n for n, m in both if not m["mpjpe_cm"] < m["initial_mpjpe_cm"]]}
+    worse = [n for n, m in both if not m["mpjpe_cm"] < m["initial_mpjpe_cm"]]
+    return {"better": len(both) - len(worse), "scenes": len(both), "worse": worse}
 
 
 def evaluate_joint_optimisation(ref: Reference, scene_dir: Path, scene, obs, config,
@@ -236,11 +235,12 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
             results["joint_optimisation"].append((name, m))
             log(f"{name:18s} joint_optimisation contact {m.get('contact_pct', float('nan')):.1f}%"
                 f" s1 rot {m.get('rotation_error_deg') or float('nan'):.2f}")
+    better = {v: mpjpe_better(results[v]) for v in variants}
     lines = []
     for v in names:
         lines += _table(v, results[v], _COLS)
-        if v in variants:
-            b = mpjpe_better(results[v])
+        if v in better:
+            b = better[v]
             lines.append(f"MPJPE below the initial motion's in {b['better']} of {b['scenes']}"
                          + (f" (not: {', '.join(b['worse'])})" if b["worse"] else ""))
         lines.append("")
@@ -251,6 +251,6 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
         write_json(json_path, {"suite": suite_name, "object": object_source,
                                "config": (config or Config()).to_dict(), "variants": {
             v: {"scenes": {n: m for n, m in rows}, "summary": summarise(rows, _COLS)
-                | ({"mpjpe_better": mpjpe_better(rows)} if v in variants else {})}
+                | ({"mpjpe_better": better[v]} if v in better else {})}
             for v, rows in results.items()}})
     return 0
