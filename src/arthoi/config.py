@@ -969,9 +969,15 @@ class Stage2Config:
     """Adam steps over the whole clip."""
     learning_rate: float = 0.01
     """Adam step (radians / metres), cosine-decayed to a tenth."""
-    w_keypoints: float = 100.0
-    """2D keypoint reprojection (robust, as the initial fit; its mean Geman-McClure value is
-    ~0.03 at the initial fit, so this weight puts it on a par with the other terms)."""
+    w_fit: float = 100.0
+    """Human reconstruction: the initial fit's own objective (``perception.body_fit``: robust
+    2D keypoints, MediaPipe's bone directions, floor, planted soles, landmark smoothness,
+    relaxed-pose prior, hinge limits) times this. The initial motion is its minimum, so the
+    body moves only as far as the interaction terms ask: with a loss of its own (2D
+    keypoints, joint smoothness) the whole clip was re-fitted and limbs the video does not
+    show well drifted (on the standard suite's true objects MPJPE 8.13 -> 7.92 cm, below the
+    initial motion's in 10 -> 12 of 14 scenes). Its kp2d term weighs 1 there; at 100 it is
+    on a par with the other terms (~0.03 at the initial fit)."""
     w_silhouette: float = 0.05
     """Body vertices projecting outside the human mask (or the object that may hide the
     body): mean squared distance to the mask, in units of ``silhouette_sigma_px``."""
@@ -1012,10 +1018,6 @@ class Stage2Config:
     """Soles below this height (and slow) are on the floor."""
     w_floor: float = 100.0
     """Body below the floor (squared metres)."""
-    w_smooth: float = 50.0
-    """L_s: joint acceleration (squared metres per frame squared)."""
-    w_limits: float = 1.0
-    """Elbow/knee hinge limits, as the initial fit."""
     collision_vertices: int = 3000
     """Body vertices the collision loss samples (plus every hand vertex)."""
     silhouette_vertices: int = 600
@@ -1041,8 +1043,8 @@ class Stage2Config:
                      "grasp_max_deg", "grasp_keep_contact_m", "hand_surface_m"):
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage2.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("w_keypoints", "w_silhouette", "w_prior", "w_contact", "w_collision",
-                     "w_foot_sliding", "w_floor", "w_smooth", "w_limits", "collision_margin_m",
+        for name in ("w_fit", "w_silhouette", "w_prior", "w_contact", "w_collision",
+                     "w_foot_sliding", "w_floor", "collision_margin_m",
                      "target_offset_m", "part_dilate_px", "iterations", "num_threads",
                      "hold_noise_px", "grasp_gap_frames", "hold_travel_slack_m",
                      "hold_extend_m"):

@@ -537,22 +537,7 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
     timings["placement"] = time.perf_counter() - t0
 
     f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
-    uv, w2d = keypoint_weights(uv_np, conf_np, cfg)
-    legs = torch.zeros(len(LANDMARK_NAMES))
-    legs[_LEGS] = 1.0
-    Kt, R_cw, t_cw = f32(K), f32(T_cw[:3, :3]), f32(T_cw[:3, 3])
-    n_t = f32(normal)
-    sigma = cfg.robust_sigma * float(camera.height)
-
-    # MediaPipe bone directions (its world axes are the camera's).
-    bi = torch.tensor([[_L[a], _L[b]] for a, b in LIMB_BONES])
-    world = f32(np.nan_to_num(world_np))
-    mp_dir = world[:, bi[:, 1]] - world[:, bi[:, 0]]
-    mp_dir = mp_dir / mp_dir.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-    conf_t = f32(conf_np)
-    w_bone = torch.minimum(conf_t[:, bi[:, 0]], conf_t[:, bi[:, 1]]) ** cfg.confidence_power
-    w_bone = torch.where(f32(np.isfinite(world_np).all(-1))[:, bi].min(-1).values > 0, w_bone,
-                         torch.zeros_like(w_bone))
+    objective = FitObjective(uv_np, conf_np, world_np, camera, (normal, offset), cfg, rig)
 
     go = f32(go0).clone().requires_grad_(True)
     tr = f32(c0).clone().requires_grad_(True)
@@ -580,37 +565,8 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
 
     def loss_terms(shape: torch.Tensor, stage: int) -> dict[str, torch.Tensor]:
         X, soles = landmarks(shape)
-        Y = X @ R_cw.T + t_cw
-        # Stage 0 places the upright body by its legs: a bent torso must come from the spine
-        # and hips in stage 1, not from tilting the whole body.
-        w = w2d * legs if stage == 0 else w2d
-        terms = {"kp2d": reprojection_loss(Y, uv, w, Kt, sigma)}
-        d = Y[:, bi[:, 1]] - Y[:, bi[:, 0]]
-        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        terms["bones"] = cfg.w_bones * (w_bone * ((d - mp_dir) ** 2).sum(-1)).sum() / (
-            w_bone.sum().clamp_min(1e-6))
-        h = torch.cat([X, soles], 1) @ n_t - offset  # [T, 33 + S] heights above the floor
-        terms["floor"] = cfg.w_floor_penetration * torch.relu(-h).pow(2).sum(-1).mean()
-        if cfg.floor_contact:
-            hs = h[:, X.shape[1]:]
-            # Softmax-weighted height: the lowest points dominate, and unlike -T logsumexp(-h/T)
-            # it equals h when a flat sole puts many points at one height (no bias).
-            lowest = (torch.softmax(-hs / cfg.floor_softmin, -1) * hs).sum(-1)
-            terms["contact"] = cfg.w_floor_contact * (lowest ** 2).mean()
-        if T > 1 and cfg.w_foot_skate > 0:
-            terms["skate"] = cfg.w_foot_skate * skate_penalty(soles, n_t, offset,
-                                                              cfg.foot_contact_height)
-        if T > 2:
-            acc = X[2:] - 2 * X[1:-1] + X[:-2]
-            vel = X[1:] - X[:-1]
-            terms["smooth"] = (cfg.w_acceleration * (acc ** 2).sum(-1).mean()
-                               + cfg.w_velocity * (vel ** 2).sum(-1).mean())
-        if stage == 0:
-            terms.pop("bones")  # the torso's directions would tilt the whole body
-        else:
-            dq = q - rig.relaxed
-            terms["pose"] = cfg.w_pose * ((dq ** 2).sum(-1) * rig.prior_weight).mean()
-            terms["limits"] = cfg.w_limits * hinge_penalty(q, rig)
+        terms = objective.terms(X, soles, q, stage)
+        if stage > 0:
             if is_phenotype:
                 terms["shape"] = cfg.w_shape * (((shape - 0.5) / cfg.shape_sigma) ** 2).mean()
             else:
@@ -661,8 +617,8 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
         p = params(shape).detach()
         out = body.forward(p)
         X = lmap.apply(out.joints, out.vertices[:, lmap.vertex_ids], out.joint_frames)
-        Y = X @ R_cw.T + t_cw
-        proj = ((Y @ Kt.T)[..., :2] / Y[..., 2:].clamp_min(1e-3)).numpy()
+        Y = X @ objective.R_cw.T + objective.t_cw
+        proj = ((Y @ objective.K.T)[..., :2] / Y[..., 2:].clamp_min(1e-3)).numpy()
     err = np.linalg.norm(proj - uv_np, axis=-1)  # [T, 33]
     ok = conf_np[:, _BODY] >= 0.5
     e = np.where(ok, err[:, _BODY], 0.0).sum(1) / np.maximum(ok.sum(1), 1)
@@ -673,6 +629,78 @@ def _fit(keypoints: Keypoints, camera, body: BodyModel, floor, cfg: BodyFitConfi
                          joint_names=list(body.joint_names), keypoints2d_error_px=e,
                          interpolated=interpolated, model=body.name, source="mediapipe",
                          timings=timings)
+
+
+class FitObjective:
+    """The fit's loss over a clip but for the shape prior, as a function of the body's
+    landmarks X [T, 33, 3] and sole points [T, S, 3] (world) and the rig's free-joint rotations
+    q [T, K, 3]. Stage II keeps it as its human-reconstruction term: the initial motion is
+    then where the body rests unless the interaction terms move it.
+
+    Args:
+        uv_np, conf_np, world_np: ``fill_missing``'s keypoints [T, 33, 2], their confidences
+            [T, 33] and MediaPipe's world landmarks [T, 33, 3] (camera axes).
+        floor: (unit normal [3], offset).
+    """
+
+    def __init__(self, uv_np: np.ndarray, conf_np: np.ndarray, world_np: np.ndarray, camera,
+                 floor: tuple[np.ndarray, float], cfg: BodyFitConfig, rig: FitRig):
+        f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+        self.cfg, self.rig = cfg, rig
+        self.uv, self.w2d = keypoint_weights(uv_np, conf_np, cfg)
+        self.legs = torch.zeros(len(LANDMARK_NAMES))
+        self.legs[_LEGS] = 1.0
+        self.K = f32(camera.K)
+        self.R_cw, self.t_cw = f32(camera.T_cw[:3, :3]), f32(camera.T_cw[:3, 3])
+        self.normal, self.offset = f32(floor[0]), float(floor[1])
+        self.sigma = cfg.robust_sigma * float(camera.height)
+        # MediaPipe bone directions (its world axes are the camera's).
+        self.bones = torch.tensor([[_L[a], _L[b]] for a, b in LIMB_BONES])
+        world = f32(np.nan_to_num(world_np))
+        d = world[:, self.bones[:, 1]] - world[:, self.bones[:, 0]]
+        self.mp_dir = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        conf_t = f32(conf_np)
+        w = torch.minimum(conf_t[:, self.bones[:, 0]], conf_t[:, self.bones[:, 1]])
+        w = w ** cfg.confidence_power
+        seen = f32(np.isfinite(world_np).all(-1))[:, self.bones].min(-1).values > 0
+        self.w_bone = torch.where(seen, w, torch.zeros_like(w))
+
+    def terms(self, X: torch.Tensor, soles: torch.Tensor, q: torch.Tensor, stage: int = 1
+              ) -> dict[str, torch.Tensor]:
+        """The loss terms; ``stage`` 0 places the upright body by its legs alone (no bone
+        directions, no pose prior: a bent torso must come from the spine and hips in stage 1,
+        not from tilting the whole body)."""
+        cfg, bi = self.cfg, self.bones
+        Y = X @ self.R_cw.T + self.t_cw
+        w = self.w2d * self.legs if stage == 0 else self.w2d
+        terms = {"kp2d": reprojection_loss(Y, self.uv, w, self.K, self.sigma)}
+        if stage > 0:
+            d = Y[:, bi[:, 1]] - Y[:, bi[:, 0]]
+            d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+            terms["bones"] = cfg.w_bones * (self.w_bone * ((d - self.mp_dir) ** 2).sum(-1)).sum() / (
+                self.w_bone.sum().clamp_min(1e-6))
+        h = torch.cat([X, soles], 1) @ self.normal - self.offset  # [T, 33 + S] heights
+        terms["floor"] = cfg.w_floor_penetration * torch.relu(-h).pow(2).sum(-1).mean()
+        if cfg.floor_contact:
+            hs = h[:, X.shape[1]:]
+            # Softmax-weighted height: the lowest points dominate, and unlike -T logsumexp(-h/T)
+            # it equals h when a flat sole puts many points at one height (no bias).
+            lowest = (torch.softmax(-hs / cfg.floor_softmin, -1) * hs).sum(-1)
+            terms["contact"] = cfg.w_floor_contact * (lowest ** 2).mean()
+        T = X.shape[0]
+        if T > 1 and cfg.w_foot_skate > 0:
+            terms["skate"] = cfg.w_foot_skate * skate_penalty(soles, self.normal, self.offset,
+                                                              cfg.foot_contact_height)
+        if T > 2:
+            acc = X[2:] - 2 * X[1:-1] + X[:-2]
+            vel = X[1:] - X[:-1]
+            terms["smooth"] = (cfg.w_acceleration * (acc ** 2).sum(-1).mean()
+                               + cfg.w_velocity * (vel ** 2).sum(-1).mean())
+        if stage > 0:
+            dq = q - self.rig.relaxed
+            terms["pose"] = cfg.w_pose * ((dq ** 2).sum(-1) * self.rig.prior_weight).mean()
+            terms["limits"] = cfg.w_limits * hinge_penalty(q, self.rig)
+        return terms
 
 
 def keypoint_weights(uv_np: np.ndarray, conf_np: np.ndarray, cfg: BodyFitConfig

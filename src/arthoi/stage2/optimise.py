@@ -3,17 +3,19 @@
 Variables: per frame the root rotation and position and the rotations of the fitting rig's
 free joints (``perception.body_fit.fit_rig``); the shape stays the initial motion's. Loss:
 
-    L = w_k2d L_2d + w_sil L_sil + w_p L_p + w_k L_k + w_c L_c + w_fs L_fs + w_floor L_floor
-        + w_s L_s + w_lim L_lim
+    L = w_fit L_fit + w_sil L_sil + w_p L_p + w_k L_k + w_c L_c + w_fs L_fs + w_floor L_floor
 
-- L_2d: robust 2D keypoint reprojection (as the initial fit);
+- L_fit: the initial fit's own objective (``perception.body_fit.FitObjective``: robust 2D
+  keypoints, MediaPipe's bone directions, floor, planted soles, landmark smoothness, relaxed
+  pose, elbow/knee hinge limits), whose minimum the initial motion is: the other terms move
+  the body only as far as the object asks;
 - L_sil: sampled body vertices projecting outside the human mask pay their distance to it
   (the object's silhouette counts as mask: it may hide the body);
 - L_p: pose, root rotation and root position near the initial motion;
 - L_k: for each active hand, the nearest of its vertices to the target (soft minimum);
 - L_c: sum over collision vertices of max(0, delta - sdf_obj(v, t)), per frame;
 - L_fs: horizontal sole velocity while the sole is on the floor;
-- L_s: joint acceleration; L_lim: elbow/knee hinge limits.
+- L_floor: sampled body vertices below the floor.
 
 Frames: world (z up), pixels OpenCV.
 """
@@ -29,11 +31,9 @@ import torch
 from arthoi.body.base import BodyModel, BodyParams
 from arthoi.config import Stage2Config
 from arthoi.perception.body_fit import (
+    FitObjective,
     fill_missing,
     fit_rig,
-    hinge_penalty,
-    keypoint_weights,
-    reprojection_loss,
     reject_false_detections,
     skate_penalty,
 )
@@ -132,10 +132,9 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
     trusted = reject_false_detections(keypoints, body_fit_config.outlier_neighbours,
                                       body_fit_config.outlier_shift,
                                       body_fit_config.outlier_scale)
-    uv_np, conf_np, _, _ = fill_missing(keypoints, body_fit_config.min_landmark_confidence,
+    uv_np, conf_np, world_np, _ = fill_missing(keypoints, body_fit_config.min_landmark_confidence,
                                         body_fit_config.interpolated_confidence, trusted)
-    uv, w2d = keypoint_weights(uv_np, conf_np, body_fit_config)
-    sigma = body_fit_config.robust_sigma * float(camera.height)
+    fit = FitObjective(uv_np, conf_np, world_np, camera, floor, body_fit_config, rig)
     Kt, R_cw, t_cw = f32(camera.K), f32(camera.T_cw[:3, :3]), f32(camera.T_cw[:3, 3])
     dist_out = f32(_outside_distance(human_masks | occluders))
     has_mask = f32(human_masks.reshape(T, -1).any(1))
@@ -164,8 +163,7 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
         out = body.forward(params(), vertex_ids=vids)
         V = out.vertices
         X = lmap.apply(out.joints, V[:, sl[0]], out.joint_frames)
-        Y = X @ R_cw.T + t_cw
-        L = {"keypoints": config.w_keypoints * reprojection_loss(Y, uv, w2d, Kt, sigma)}
+        L = {f"fit_{k}": config.w_fit * v for k, v in fit.terms(X, V[:, sl[1]], q).items()}
         if config.w_silhouette > 0:
             Ys = V[:, sl[3]] @ R_cw.T + t_cw
             px = (Ys @ Kt.T)[..., :2] / Ys[..., 2:].clamp_min(0.05)
@@ -195,10 +193,6 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
                 soles, normal, offset, config.foot_contact_height_m / 3)
         h = torch.cat([soles, V[:, sl[2]]], 1) @ normal - offset
         L["floor"] = config.w_floor * torch.relu(-h).pow(2).sum(-1).mean()
-        if T > 2:
-            J = out.joints
-            L["smooth"] = config.w_smooth * ((J[2:] - 2 * J[1:-1] + J[:-2]) ** 2).sum(-1).mean()
-        L["limits"] = config.w_limits * hinge_penalty(q, rig)
         return L
 
     opt = torch.optim.Adam([go, tr, q], lr=config.learning_rate)
