@@ -369,3 +369,33 @@ def test_fit_with_the_smplx_backend(smplx_body):
     assert motion.model == "smplx" and motion.joint_names == SMPLX_JOINT_NAMES
     assert _mpjpe(smplx_body, motion.joints, out.joints.numpy()) < 0.05
     assert np.nanmean(motion.keypoints2d_error_px) < 2.0
+
+
+def test_stage2_without_the_object_rests_at_the_fit(body, scenario):
+    """Stage II's human-reconstruction term is the fit's own objective: with the object's
+    terms off the refined body stays where the fit put it, also where the keypoints are noisy
+    low-confidence guesses (a hidden leg), which a re-fit of its own would move."""
+    from arthoi.config import BodyFitConfig, Stage2Config
+    from arthoi.stage2.contacts import ContactTargets
+    from arthoi.stage2.optimise import refine_human
+
+    camera, _, _, X = scenario
+    kp = _synth_keypoints(camera, X, noise_px=3.0, seed=1)
+    leg = [LANDMARK_NAMES.index(f"right_{n}") for n in ("knee", "ankle", "heel", "foot_index")]
+    kp.confidence[:, leg] = 0.4
+    motion = fit_initial_motion(kp, camera, body)
+    T = motion.num_frames
+    nan = np.full((T, 2, 3), np.nan)
+    none = ContactTargets(np.zeros(T, bool), np.zeros((T, 2), bool), nan, nan.copy(),
+                          np.zeros((T, 2)))
+    masks = np.ones((T, camera.height, camera.width), bool)
+    cfg = Stage2Config(use_contact=False, use_collision=False, use_foot_sliding=False,
+                       grasp=False)
+    out = refine_human(body, motion, kp, masks, np.zeros_like(masks), camera,
+                       (np.array([0.0, 0.0, 1.0]), 0.0), None, np.tile(np.eye(4), (T, 1, 1)),
+                       none, cfg, BodyFitConfig())
+    ids = [body.joint_index(n) for n in fit_rig(body).limb_joints]
+    drift = np.linalg.norm(out.joints[:, ids] - motion.joints[:, ids], axis=-1)
+    # (with a re-fitting loss of Stage II's own: 8.7 cm)
+    assert drift.max() < 0.02, drift.max()
+    assert drift.mean() < 0.005, drift.mean()

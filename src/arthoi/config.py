@@ -921,6 +921,12 @@ class Stage2Config:
     """...when its following error is under this (1: no better than a hand that stays still
     would; on the standard suite's true objects the holding hands' errors are 0.10-0.69): a
     part's motion that no hand follows is Stage I's, not the person's."""
+    hold_min_travel_px: float = 4.0
+    """No hand holds in a grasp whose held point's projection moves less than this (pixels,
+    over the grasp; twice ``hold_noise_px``): there the following error cannot tell a hand
+    that holds from one that stays still (Stage I's drawer_0: a 1 cm jitter of the closed
+    drawer, 0.7 px, "held" by the hand beside it). On the standard suite's true objects the
+    holders' points move 8.7-30.6 px."""
     hold_gap_m: float = 0.25
     """A hand holds only if the initial motion's hand is within this of its held point
     (median over the grasp; across the line of sight when it is not clearly seen, its depth a
@@ -1037,7 +1043,7 @@ class Stage2Config:
                 raise ArthoiError(f"stage2.{name} must be in (0, 1), got {getattr(self, name)}")
         for name in ("hand_radius_scale", "hand_min_radius_px", "hold_reach_px",
                      "hold_error", "hold_max_error", "release_px", "hold_travel_ratio",
-                     "hold_gap_m",
+                     "hold_gap_m", "hold_min_travel_px",
                      "learning_rate", "silhouette_sigma_px", "prior_sigma_rad", "prior_sigma_m",
                      "contact_sigma_m", "sdf_spacing_m", "foot_contact_height_m",
                      "grasp_max_deg", "grasp_keep_contact_m", "hand_surface_m"):

@@ -278,6 +278,35 @@ def first_touch(eye: np.ndarray, X: np.ndarray, tree, radius: float, step: float
     return held, out
 
 
+def choose_holders(evidence: list, hand_joints: np.ndarray, config) -> tuple[list, dict]:
+    """Which hands hold in one grasp, from each hand's ``hold_evidence`` (None: no held
+    point) extended with ``gap`` (m), ``path`` [G, 3] (the held point over the grasp's G
+    frames, world), ``eye`` (None for a hand clearly seen) and the initial motion's hand
+    centres ``hand_joints`` [G, 2, 3] over the grasp. Returns the holders' indices (0 left,
+    1 right) and, per refused hand, why (docs/stage2.md §1)."""
+    near = [k for k in range(2)
+            if evidence[k] is not None and evidence[k]["gap"] <= config.hold_gap_m]
+    refused = {HANDS[k]: (f"its held point moves {evidence[k]['travel']:.1f} px in the "
+                          "image, which a still hand follows as well")
+               for k in near if evidence[k]["travel"] < config.hold_min_travel_px}
+    near = [k for k in near if HANDS[k] not in refused]
+    best = max(near, key=lambda k: evidence[k]["followed"], default=None)
+    if best is not None and not evidence[best]["error"] < config.hold_max_error:
+        refused[HANDS[best]] = (f"it follows the held point no better than a still hand "
+                                f"would (error {evidence[best]['error']:.2f})")
+        best = None
+    holders = [k for k in near if k == best or (
+        HANDS[k] not in refused and evidence[k]["error"] <= config.hold_error
+        and evidence[k]["offset_px"] <= config.hold_noise_px)]
+    for k in holders:
+        point_m = _travel(evidence[k]["path"], evidence[k]["eye"])
+        hand_m = _travel(hand_joints[:, k], evidence[k]["eye"])
+        if point_m > config.hold_travel_ratio * hand_m + config.hold_travel_slack_m:
+            refused[HANDS[k]] = (f"the held point travels {point_m:.2f} m while the hand "
+                                 f"moves {hand_m:.2f} m")
+    return [k for k in holders if HANDS[k] not in refused], refused
+
+
 def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
                   hand_joints: np.ndarray, config, full_view=None) -> ContactTargets:
     """Contact frames and 3D targets.
@@ -376,24 +405,7 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
             evidence.append(ev | {"point": point, "out": out / max(np.linalg.norm(out), 1e-12),
                                   "path": X, "eye": eye,
                                   "gap": _gap(X, hand_joints[start:end, k], eye)})
-        near = [k for k in range(2)
-                if evidence[k] is not None and evidence[k]["gap"] <= config.hold_gap_m]
-        best = max(near, key=lambda k: evidence[k]["followed"], default=None)
-        refused = {}
-        if best is not None and not evidence[best]["error"] < config.hold_max_error:
-            refused[HANDS[best]] = (f"it follows the held point no better than a still hand "
-                                    f"would (error {evidence[best]['error']:.2f})")
-            best = None
-        holders = [k for k in near if k == best or (
-            HANDS[k] not in refused and evidence[k]["error"] <= config.hold_error
-            and evidence[k]["offset_px"] <= config.hold_noise_px)]
-        for k in holders:
-            point_m = _travel(evidence[k]["path"], evidence[k]["eye"])
-            hand_m = _travel(hand_joints[start:end, k], evidence[k]["eye"])
-            if point_m > config.hold_travel_ratio * hand_m + config.hold_travel_slack_m:
-                refused[HANDS[k]] = (f"the held point travels {point_m:.2f} m while the hand "
-                                     f"moves {hand_m:.2f} m")
-        holders = [k for k in holders if HANDS[k] not in refused]
+        holders, refused = choose_holders(evidence, hand_joints[start:end], config)
         for k in holders:
             ev = evidence[k]
             X = poses[:, :3, :3] @ ev["point"] + poses[:, :3, 3]
