@@ -657,3 +657,34 @@ def test_mpjpe_better_counts_scenes_below_their_initial_motion():
             ("c", {"mpjpe_cm": 7.0, "initial_mpjpe_cm": 6.5}),
             ("d", {"error": "stage I: no motion"})]  # refused: counts in neither
     assert mpjpe_better(rows) == {"better": 1, "scenes": 3, "worse": ["b", "c"]}
+
+
+def test_choose_holders_needs_a_point_that_moves_more_than_the_noise():
+    """A grasp whose held point barely moves in the image (a closed drawer's 1 cm jitter,
+    0.7 px) is held by no hand: the following error, whose denominator is then the
+    keypoints' noise alone, is as low for a still hand as for one that holds."""
+    from arthoi.config import Stage2Config
+    from arthoi.stage2.contacts import choose_holders
+
+    cfg = Stage2Config()
+    G = 6
+    path = np.zeros((G, 3))
+    path[:, 0] = np.linspace(0, 0.2, G)  # the held point slides 20 cm
+    hands = np.zeros((G, 2, 3))
+    hands[:, 0, 0] = np.linspace(0, 0.2, G)  # the left hand goes with it
+
+    def evidence(travel, error=0.5, followed=1.0, gap=0.1):
+        return {"travel": travel, "error": error, "followed": followed, "offset_px": 1.0,
+                "gap": gap, "path": path, "eye": None}
+
+    holders, refused = choose_holders([evidence(10.0), None], hands, cfg)
+    assert holders == [0] and not refused
+    holders, refused = choose_holders([evidence(0.7, followed=-1.0), None], hands, cfg)
+    assert holders == [] and "0.7 px" in refused["left"]
+    # Followed no better than a still hand (error 1 or more): no hold either.
+    holders, refused = choose_holders([evidence(10.0, error=1.2), None], hands, cfg)
+    assert holders == [] and "error 1.20" in refused["left"]
+    # A far hand is not considered; one whose point travels far more than it moved is refused.
+    assert choose_holders([evidence(10.0, gap=0.4), None], hands, cfg) == ([], {})
+    holders, refused = choose_holders([None, evidence(10.0)], hands, cfg)
+    assert holders == [] and "travels 0.20 m" in refused["right"]
