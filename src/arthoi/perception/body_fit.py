@@ -677,8 +677,8 @@ class FitObjective:
         if stage > 0:
             d = Y[:, bi[:, 1]] - Y[:, bi[:, 0]]
             d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-            terms["bones"] = cfg.w_bones * (self.w_bone * ((d - self.mp_dir) ** 2).sum(-1)).sum() / (
-                self.w_bone.sum().clamp_min(1e-6))
+            err = (self.w_bone * ((d - self.mp_dir) ** 2).sum(-1)).sum()
+            terms["bones"] = cfg.w_bones * err / self.w_bone.sum().clamp_min(1e-6)
         h = torch.cat([X, soles], 1) @ self.normal - self.offset  # [T, 33 + S] heights
         terms["floor"] = cfg.w_floor_penetration * torch.relu(-h).pow(2).sum(-1).mean()
         if cfg.floor_contact:

@@ -132,9 +132,12 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
     trusted = reject_false_detections(keypoints, body_fit_config.outlier_neighbours,
                                       body_fit_config.outlier_shift,
                                       body_fit_config.outlier_scale)
-    uv_np, conf_np, world_np, _ = fill_missing(keypoints, body_fit_config.min_landmark_confidence,
-                                        body_fit_config.interpolated_confidence, trusted)
-    fit = FitObjective(uv_np, conf_np, world_np, camera, floor, body_fit_config, rig)
+    uv_np, conf_np, world_np, _ = fill_missing(
+        keypoints, body_fit_config.min_landmark_confidence,
+        body_fit_config.interpolated_confidence, trusted)
+    n_floor = np.asarray(floor[0], np.float64)
+    fit = FitObjective(uv_np, conf_np, world_np, camera,
+                       (n_floor / np.linalg.norm(n_floor), float(floor[1])), body_fit_config, rig)
     Kt, R_cw, t_cw = f32(camera.K), f32(camera.T_cw[:3, :3]), f32(camera.T_cw[:3, 3])
     dist_out = f32(_outside_distance(human_masks | occluders))
     has_mask = f32(human_masks.reshape(T, -1).any(1))
