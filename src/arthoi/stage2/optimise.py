@@ -138,11 +138,10 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
     n_floor = np.asarray(floor[0], np.float64)
     fit = FitObjective(uv_np, conf_np, world_np, camera,
                        (n_floor / np.linalg.norm(n_floor), float(floor[1])), body_fit_config, rig)
-    Kt, R_cw, t_cw = f32(camera.K), f32(camera.T_cw[:3, :3]), f32(camera.T_cw[:3, 3])
+    # The fit's camera and floor serve the other terms too.
+    Kt, R_cw, t_cw, normal, offset = fit.K, fit.R_cw, fit.t_cw, fit.normal, fit.offset
     dist_out = f32(_outside_distance(human_masks | occluders))
     has_mask = f32(human_masks.reshape(T, -1).any(1))
-    normal = f32(floor[0] / np.linalg.norm(floor[0]))
-    offset = float(floor[1])
     P = f32(poses)
     active = torch.as_tensor(contacts.active)
     targets = f32(np.nan_to_num(contacts.targets))
