@@ -104,6 +104,10 @@ def test_grasp_runs_and_moving_frames():
     s[25:] -= 0.1
     assert np.nonzero(moving_frames(s, 0.01, 3))[0].tolist() == \
         list(range(5, 18)) + list(range(23, 27))
+    # One outlying frame at either end of the clip is no motion: the windows there keep
+    # their length (a median of one or two frames would follow it).
+    s = np.concatenate([[0.3], np.zeros(10), np.linspace(0, 1, 11), np.ones(10), [1.3]])
+    assert np.nonzero(moving_frames(s, 0.01, 3))[0].tolist() == list(range(11, 22))
     P = np.tile(np.eye(4), (3, 1, 1))
     P[1, 0, 3], P[2, 0, 3] = 0.1, 0.25
     assert progress(P, np.zeros((5, 3))).tolist() == pytest.approx([0.0, 0.1, 0.25])

@@ -71,9 +71,11 @@ def progress(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def moving_frames(states: np.ndarray, fraction: float, half_window: int = 1) -> np.ndarray:
     """[T] bool: the median state over frames t..t+h differs from that over t-h..t (h =
-    ``half_window``, clipped at the clip's ends) by more than ``fraction`` of the state's
-    range per frame (times h + 1). A solved state jittering about a still part leaves the
-    medians alike; motion, a sudden push included, moves one away from the other."""
+    ``half_window``) by more than ``fraction`` of the state's range per frame (times h + 1).
+    A solved state jittering about a still part leaves the medians alike; motion, a sudden
+    push included, moves one away from the other. At the clip's ends a window keeps its h + 1
+    frames, shifted inside the clip: a median of fewer is one frame's outlier (Stage I's
+    drawer_1: a last frame 3.7 cm off, with nothing moving in the video)."""
     s = np.asarray(states, float)
     T = len(s)
     span = float(s.max() - s.min()) if T else 0.0
@@ -81,8 +83,10 @@ def moving_frames(states: np.ndarray, fraction: float, half_window: int = 1) -> 
     if span <= 0:
         return out
     h = int(half_window)
+    last = max(T - h - 1, 0)  # the last start of a whole window
     for t in range(T):
-        before, after = np.median(s[max(t - h, 0):t + 1]), np.median(s[t:t + h + 1])
+        b, a = min(max(t - h, 0), last), min(t, last)
+        before, after = np.median(s[b:b + h + 1]), np.median(s[a:a + h + 1])
         out[t] = abs(after - before) > fraction * span * (h + 1)
     return out
 
