@@ -195,6 +195,11 @@ def test_holds_extend_while_the_hand_stays_at_the_held_point():
     assert hold_span(r, 3, 9, 6.0, 8, close=close) == (3, 11)
     close[10] = False
     assert hold_span(r, 3, 9, 6.0, 8, close=close) == (3, 10)
+    # A hidden hand that went away from a part still moving in the reconstruction (11-13):
+    # its image is no evidence either way, its distance is.
+    close = np.ones(len(r), bool)
+    close[11:] = False
+    assert hold_span(r, 3, 14, 6.0, 8, clear, close) == (2, 11)
 
 
 class _Keypoints:

@@ -222,13 +222,18 @@ def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
     (``clear`` [T] bool; every frame when None) more than ``release_px`` beyond its median
     residual over the grasp (a part whose reconstructed motion drifts on after the hand let
     go; a hand hidden behind the part, its keypoints guessed, is not evidence that it let
-    go); then the hold grows both ways while the hand stays at the held point, its residual
-    at most ``release_px`` above the hold's at that end, for at most ``max_frames`` frames
-    each way, and (``close`` [T] bool, if given) while the hand is near the point in 3D (a
-    hand coming toward the camera onto the handle stays on its image long before it
-    arrives); a frame where the hand is not seen ends it."""
+    go), and while the hand is not near the point in 3D (``close`` [T] bool, if given: a
+    hidden hand that left a part whose reconstructed motion goes on); then the hold grows
+    both ways while the hand stays at the held point, its residual at most ``release_px``
+    above the hold's at that end, for at most ``max_frames`` frames each way, and while it
+    is near the point in 3D (a hand coming toward the camera onto the handle stays on its
+    image long before it arrives); a frame where the hand is not seen ends it."""
     T = len(residual)
     close = np.ones(T, bool) if close is None else close
+    while end - start > 1 and not close[start]:
+        start += 1
+    while end - start > 1 and not close[end - 1]:
+        end -= 1
     inside = residual[start:end][np.isfinite(residual[start:end])]
     if len(inside):
         limit = float(np.median(inside)) + release_px
