@@ -952,7 +952,8 @@ class Stage2Config:
     """...and by at most this many frames each way..."""
     hold_extend_m: float = 0.10
     """...while the initial motion's hand is within this much more of the held point than its
-    median over the grasp (``hold_gap_m``'s distance): on Stage I's drawer_0 the right hand
+    median over the grasp (``hold_gap_m``'s distance; a grasp's ends farther than that are
+    trimmed, the hand hidden or not): on Stage I's drawer_0 the right hand
     stays on the handle's image from frame 8 but reaches it at 13 (0.27 m away at 8, 0.06 m
     over the grasp). On the suite's true objects 0.10 m drops 12 of the 66 hand-frames held
     beyond the truth and 3 of its 394; 0.05 m, 31 and 32."""

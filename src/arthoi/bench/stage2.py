@@ -233,8 +233,9 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
         if with_jo:
             m = evaluate_joint_optimisation(ref, path, scene, obs, base, body)
             results["joint_optimisation"].append((name, m))
+            rot_jo = m.get("rotation_error_deg")  # 0.0 for a prismatic joint: not "missing"
             log(f"{name:18s} joint_optimisation contact {m.get('contact_pct', float('nan')):.1f}%"
-                f" s1 rot {m.get('rotation_error_deg') or float('nan'):.2f}")
+                f" s1 rot {float('nan') if rot_jo is None else rot_jo:.2f}")
     better = {v: mpjpe_better(results[v]) for v in variants}
     lines = []
     for v in names:
