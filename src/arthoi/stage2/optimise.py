@@ -135,9 +135,8 @@ def _refine(body, motion, keypoints, human_masks, occluders, camera, floor, sdf,
     uv_np, conf_np, world_np, _ = fill_missing(
         keypoints, body_fit_config.min_landmark_confidence,
         body_fit_config.interpolated_confidence, trusted)
-    n_floor = np.asarray(floor[0], np.float64)
-    fit = FitObjective(uv_np, conf_np, world_np, camera,
-                       (n_floor / np.linalg.norm(n_floor), float(floor[1])), body_fit_config, rig)
+    # The scene loader makes the floor normal unit (scene.format): no second normalisation.
+    fit = FitObjective(uv_np, conf_np, world_np, camera, floor, body_fit_config, rig)
     # The fit's camera and floor serve the other terms too.
     Kt, R_cw, t_cw, normal, offset = fit.K, fit.R_cw, fit.t_cw, fit.normal, fit.offset
     dist_out = f32(_outside_distance(human_masks | occluders))
