@@ -658,6 +658,54 @@ def test_hands_deep_in_the_object_are_turned_out_at_the_wrist():
     assert np.linalg.norm(turn) > np.radians(10)
 
 
+def test_a_run_of_deep_frames_gets_one_turn():
+    """The block holding the hanging right hand's fingers shifts a little from frame to
+    frame: each frame's turn stays within the fine grid around one turn for the run (turns
+    chosen frame by frame jump between rotations of equal depth, and the landmark smoothness
+    then moves the arm), and still leaves far less of the hand inside."""
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    from arthoi.body import load_body_model
+    from arthoi.config import Stage2Config
+    from arthoi.stage2.optimise import turn_hands_out
+    from arthoi.stage2.sdf import ObjectSDF
+
+    body = load_body_model("anny")
+    T = 6
+    motion = _standing_motion(body, T)
+    hand = torch.as_tensor(body.hand_vertex_ids("right"))
+    wrist = body.joint_index(body.hand_joint_names("right")[0])
+    with torch.no_grad():
+        w = body.forward(motion.params).joints[0, wrist].numpy()
+    block = trimesh.creation.box((0.4, 0.4, 0.3))
+    block.apply_translation([w[0], w[1], w[2] - 0.03 - 0.15])
+    sdf = ObjectSDF.from_meshes(None, block, spacing=0.005)
+    poses = np.tile(np.eye(4), (T, 1, 1))
+    rng = np.random.default_rng(3)
+    poses[:5, :3, 3] = rng.uniform(-0.04, 0.04, (5, 3))  # the block jitters on frames 0-4
+    poses[5, :3, 3] = [5.0, 0.0, 0.0]  # and is away on frame 5
+    P = torch.as_tensor(poses, dtype=torch.float32)
+    cfg = Stage2Config()
+
+    def inside(params):
+        with torch.no_grad():
+            V = body.forward(params, vertex_ids=hand).vertices
+        return torch.relu(cfg.collision_margin_m - sdf(V, P)).sum(1).numpy()
+
+    before = inside(motion.params)
+    assert (before[:5] > 0.5).all() and before[5] == 0.0
+    p = turn_hands_out(body, motion.params, sdf, P, cfg)
+    assert inside(p)[:5].sum() < 0.2 * before[:5].sum()
+    assert torch.equal(p.body_pose[5], motion.params.body_pose[5])
+    own = Rotation.from_rotvec(motion.params.body_pose[:5, wrist - 1].double().numpy())
+    turn = (own.inv() * Rotation.from_rotvec(p.body_pose[:5, wrist - 1].double().numpy())
+            ).as_rotvec()
+    fine = 2 * cfg.turn_hands_max_deg / 6 / 4  # degrees
+    spread = np.degrees(turn.max(0) - turn.min(0))
+    assert (spread <= 4 * fine + 1e-6).all(), spread
+
+
 def test_mpjpe_better_counts_scenes_below_their_initial_motion():
     from arthoi.bench.stage2 import mpjpe_better
 

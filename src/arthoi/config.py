@@ -1017,6 +1017,9 @@ class Stage2Config:
     """A hand is turned out on frames where a vertex of it is deeper than this inside."""
     turn_hands_max_deg: float = 60.0
     """Largest turn of the wrist: each component of the turn's rotation vector (degrees)."""
+    turn_hands_coherence: float = 0.1
+    """How far a frame's turn may leave its run's common turn: metres of summed depth per
+    radian squared."""
     sdf_spacing_m: float = 0.01
     """Grid spacing of the object's precomputed signed distance."""
     w_foot_sliding: float = 100.0
@@ -1047,14 +1050,15 @@ class Stage2Config:
                      "hold_gap_m", "hold_min_travel_px",
                      "learning_rate", "silhouette_sigma_px", "prior_sigma_rad", "prior_sigma_m",
                      "contact_sigma_m", "sdf_spacing_m", "foot_contact_height_m",
-                     "grasp_max_deg", "grasp_keep_contact_m", "hand_surface_m"):
+                     "grasp_max_deg", "grasp_keep_contact_m", "hand_surface_m",
+                     "turn_hands_max_deg"):
             if not getattr(self, name) > 0:
                 raise ArthoiError(f"stage2.{name} must be > 0, got {getattr(self, name)}")
         for name in ("w_fit", "w_silhouette", "w_prior", "w_contact", "w_collision",
                      "w_foot_sliding", "w_floor", "collision_margin_m",
                      "target_offset_m", "part_dilate_px", "iterations", "num_threads",
                      "hold_noise_px", "grasp_gap_frames", "hold_travel_slack_m",
-                     "hold_extend_m"):
+                     "hold_extend_m", "turn_hands_coherence", "turn_hands_depth_m"):
             if getattr(self, name) < 0:
                 raise ArthoiError(f"stage2.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("min_contact_pixels", "max_lift_pixels", "moving_window_frames",

@@ -253,10 +253,16 @@ def turn_hands_out(body: BodyModel, params: BodyParams, sdf, poses: torch.Tensor
     object (box_0: 10 cm into the box top). Left to the whole-clip optimisation, the
     collision term pushes each vertex along its nearest surface's normal, and the arm moves
     (along the line of sight, where the keypoints cannot refute it) instead of the hand
-    turning. The rotation is found by a grid search (a coarse grid, then a finer one around
-    its best) on the hand's vertices at that frame's object state (poses [T, 4, 4]).
+    turning. Each run of deep frames gets one turn, found by a grid search (a coarse grid,
+    then a finer one around its best) on the hand's vertices summed over the run's frames at
+    their object states (poses [T, 4, 4]); each frame's turn is then the best within the fine
+    grid around it, kept near it (``turn_hands_coherence``): turns chosen frame by frame jump
+    between unrelated rotations of equal depth (box_0: 20-45° between neighbouring frames),
+    and the fit's landmark smoothness then moves the arm to smooth the hand.
     """
     from scipy.spatial.transform import Rotation
+
+    from arthoi.stage2.contacts import _runs
 
     pose = params.body_pose.detach().clone()
     coarse = np.radians(np.linspace(-config.turn_hands_max_deg, config.turn_hands_max_deg, 7))
@@ -269,29 +275,36 @@ def turn_hands_out(body: BodyModel, params: BodyParams, sdf, poses: torch.Tensor
         j = body.joint_index(body.hand_joint_names(side)[0]) - 1  # the wrist's body_pose row
         V = body.forward(BodyParams(params.global_orient, params.transl, pose, params.shape),
                          vertex_ids=ids).vertices
-        deep = sdf(V, poses).amin(1) < -config.turn_hands_depth_m
-        for t in np.flatnonzero(deep.numpy()):
-            own = Rotation.from_rotvec(pose[t, j].numpy().astype(np.float64))
-            best, best_cost = np.zeros(3), np.inf
+        deep = (sdf(V, poses).amin(1) < -config.turn_hands_depth_m).numpy()
+        own = Rotation.from_rotvec(pose[:, j].numpy().astype(np.float64))
+
+        def inside(t: int, offsets: np.ndarray) -> np.ndarray:
+            """[n] summed depth of the hand's vertices at frame t, turned by each offset."""
+            n = len(offsets)
+            cand = pose[t].expand(n, -1, -1).clone()
+            cand[:, j] = torch.as_tensor((own[t] * Rotation.from_rotvec(offsets)).as_rotvec(),
+                                         dtype=pose.dtype)
+            shape = params.shape if params.shape.ndim == 1 else params.shape[t].expand(n, -1)
+            Vc = body.forward(BodyParams(params.global_orient[t].expand(n, -1),
+                                         params.transl[t].expand(n, -1), cand, shape),
+                              vertex_ids=ids).vertices
+            return inside_depth(sdf, Vc, poses[t].expand(n, -1, -1), margin).numpy()
+
+        for s, e in _runs(deep):
+            common = np.zeros(3)
             for grid in grids:
-                offsets = np.clip(best + grid, -limit, limit)
-                cand = pose[t].expand(len(offsets), -1, -1).clone()
-                cand[:, j] = torch.as_tensor((own * Rotation.from_rotvec(offsets)).as_rotvec(),
-                                             dtype=pose.dtype)
-                n = len(offsets)
-                shape = params.shape if params.shape.ndim == 1 else params.shape[t].expand(n, -1)
-                Vc = body.forward(BodyParams(params.global_orient[t].expand(n, -1),
-                                             params.transl[t].expand(n, -1), cand, shape),
-                                  vertex_ids=ids).vertices
-                inside = inside_depth(sdf, Vc, poses[t].expand(n, -1, -1), margin)
+                offsets = np.clip(common + grid, -limit, limit)
                 # Among equally good turns the smallest (a tie-breaker: 1 cm of summed depth
                 # per radian squared).
-                cost = inside.numpy() + 0.01 * (offsets ** 2).sum(1)
-                k = int(np.argmin(cost))
-                if cost[k] < best_cost:
-                    best, best_cost = offsets[k], cost[k]
-            pose[t, j] = torch.as_tensor((own * Rotation.from_rotvec(best)).as_rotvec(),
-                                         dtype=pose.dtype)
+                cost = sum(inside(t, offsets) for t in range(s, e)) + 0.01 * (e - s) * (
+                    offsets ** 2).sum(1)
+                common = offsets[int(np.argmin(cost))]
+            offsets = np.clip(common + grids[1], -limit, limit)
+            near = config.turn_hands_coherence * ((offsets - common) ** 2).sum(1)
+            for t in range(s, e):
+                best = offsets[int(np.argmin(inside(t, offsets) + near))]
+                pose[t, j] = torch.as_tensor((own[t] * Rotation.from_rotvec(best)).as_rotvec(),
+                                             dtype=pose.dtype)
     return BodyParams(params.global_orient, params.transl, pose, params.shape)
 
 
