@@ -200,6 +200,11 @@ def test_holds_extend_while_the_hand_stays_at_the_held_point():
     close = np.ones(len(r), bool)
     close[11:] = False
     assert hold_span(r, 3, 14, 6.0, 8, clear, close) == (2, 11)
+    # A residual creeping up as the hand leaves a part whose motion goes on (box_0's left
+    # hand on Stage I's box): the trimming ends the hold at 11 (7.8 px is beyond 6 of the
+    # grasp's 1); the extension, measured from the frames before, does not walk back over it.
+    r = np.array([30, 20, 7, 1, 1, 1, 1, 1, 1, 1, 2.8, 5.5, 7.8, 10.9, 16.2])
+    assert hold_span(r, 3, 15, 6.0, 8) == (2, 12)
 
 
 class _Keypoints:

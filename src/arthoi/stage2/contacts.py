@@ -224,12 +224,13 @@ def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
     go; a hand hidden behind the part, its keypoints guessed, is not evidence that it let
     go), and while the hand is not near the point in 3D (``close`` [T] bool, if given: a
     hidden hand that left a part whose reconstructed motion goes on); then the hold grows
-    both ways while the hand stays at the held point, its residual at most ``release_px``
+    at each end the trimming left where it was, while the hand stays at the held point, its residual at most ``release_px``
     above the hold's at that end, for at most ``max_frames`` frames each way, and while it
     is near the point in 3D (a hand coming toward the camera onto the handle stays on its
     image long before it arrives); a frame where the hand is not seen ends it."""
     T = len(residual)
     close = np.ones(T, bool) if close is None else close
+    grasp = (start, end)
     while end - start > 1 and not close[start]:
         start += 1
     while end - start > 1 and not close[end - 1]:
@@ -243,14 +244,16 @@ def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
         while end - start > 1 and clear[end - 1] and not residual[end - 1] <= limit:
             end -= 1
     s, e = start, end
-    near = residual[start:start + 3]
-    near = near[np.isfinite(near)]
+    # An end the trimming moved stays: the residual creeping up frame by frame would let
+    # the extension walk back over the frames the trimming took (box_0's left hand).
+    near = residual[start:start + 3] if start == grasp[0] else []
+    near = near[np.isfinite(near)] if len(near) else near
     if len(near):
         limit = float(np.median(near)) + release_px
         while s > 0 and start - s < max_frames and residual[s - 1] <= limit and close[s - 1]:
             s -= 1
-    far = residual[max(start, end - 3):end]
-    far = far[np.isfinite(far)]
+    far = residual[max(start, end - 3):end] if end == grasp[1] else []
+    far = far[np.isfinite(far)] if len(far) else far
     if len(far):
         limit = float(np.median(far)) + release_px
         while e < T and e - end < max_frames and residual[e] <= limit and close[e]:
