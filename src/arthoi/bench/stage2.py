@@ -187,6 +187,21 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
     with_jo = ablations and object_source != "gt"
     names = ["initial"] + variants + (["joint_optimisation"] if with_jo else [])
     results: dict[str, list] = {v: [] for v in names}
+    better: dict[str, dict] = {}
+
+    def save(complete: bool) -> None:
+        """The JSON so far (after each scene: a run cut short keeps its finished scenes)."""
+        if not json_path:
+            return
+        from arthoi.io import write_json
+
+        write_json(json_path, {"suite": suite_name, "object": object_source,
+                               "complete": complete,
+                               "config": (config or Config()).to_dict(), "variants": {
+            v: {"scenes": {n: m for n, m in rows}, "summary": summarise(rows, _COLS)
+                | ({"mpjpe_better": better[v]} if v in better else {})}
+            for v, rows in results.items()}})
+
     body = None
     for category, seed, path in scenes:
         if categories and category not in categories:
@@ -236,7 +251,8 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
             rot_jo = m.get("rotation_error_deg")  # 0.0 for a prismatic joint: not "missing"
             log(f"{name:18s} joint_optimisation contact {m.get('contact_pct', float('nan')):.1f}%"
                 f" s1 rot {float('nan') if rot_jo is None else rot_jo:.2f}")
-    better = {v: mpjpe_better(results[v]) for v in variants}
+        save(complete=False)
+    better.update({v: mpjpe_better(results[v]) for v in variants})
     lines = []
     for v in names:
         lines += _table(v, results[v], _COLS)
@@ -246,12 +262,5 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
                          + (f" (not: {', '.join(b['worse'])})" if b["worse"] else ""))
         lines.append("")
     log("\n".join(lines))
-    if json_path:
-        from arthoi.io import write_json
-
-        write_json(json_path, {"suite": suite_name, "object": object_source,
-                               "config": (config or Config()).to_dict(), "variants": {
-            v: {"scenes": {n: m for n, m in rows}, "summary": summarise(rows, _COLS)
-                | ({"mpjpe_better": better[v]} if v in better else {})}
-            for v, rows in results.items()}})
+    save(complete=True)
     return 0
