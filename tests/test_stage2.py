@@ -607,37 +607,52 @@ def test_gap_across_the_line_of_sight():
     assert np.isclose(_gap(X, H, np.zeros(3)), 0.1)
 
 
-def test_hands_deep_in_the_object_are_turned_out_at_the_wrist():
-    """A block just below the hanging right hand's wrist holds its fingers: the turn-out
-    leaves far less of the hand inside by turning the wrist alone; a frame where the block is
-    away is left as it was."""
+def _hand_in_a_block(body, poses):
+    """A standing body whose hanging right hand's fingers are in a block (its top face 3 cm
+    below the wrist) moved by poses [T, 4, 4] as a moving part. Returns the motion, the
+    block's ``ObjectSDF``, the wrist's joint index and ``inside(params)`` [T]: the hand's
+    summed depth (collision term's measure) on each frame."""
     import trimesh
 
-    from arthoi.body import load_body_model
     from arthoi.config import Stage2Config
-    from arthoi.stage2.optimise import turn_hands_out
     from arthoi.stage2.sdf import ObjectSDF
 
-    body = load_body_model("anny")
-    T = 2
-    motion = _standing_motion(body, T)
+    motion = _standing_motion(body, len(poses))
     hand = torch.as_tensor(body.hand_vertex_ids("right"))
     wrist = body.joint_index(body.hand_joint_names("right")[0])
     with torch.no_grad():
-        out0 = body.forward(motion.params)
-    w = out0.joints[0, wrist].numpy()
+        w = body.forward(motion.params).joints[0, wrist].numpy()
     block = trimesh.creation.box((0.4, 0.4, 0.3))
-    block.apply_translation([w[0], w[1], w[2] - 0.03 - 0.15])  # top face 3 cm below the wrist
-    sdf = ObjectSDF.from_meshes(None, block, spacing=0.005)  # a moving part...
-    poses = np.tile(np.eye(4), (T, 1, 1))
-    poses[1, :3, 3] = [5.0, 0.0, 0.0]  # ...elsewhere on frame 1
+    block.apply_translation([w[0], w[1], w[2] - 0.03 - 0.15])
+    sdf = ObjectSDF.from_meshes(None, block, spacing=0.005)
     P = torch.as_tensor(poses, dtype=torch.float32)
-    cfg = Stage2Config()
+    margin = Stage2Config().collision_margin_m
 
     def inside(params):
         with torch.no_grad():
             V = body.forward(params, vertex_ids=hand).vertices
-        return torch.relu(cfg.collision_margin_m - sdf(V, P)).sum(1).numpy()
+        return torch.relu(margin - sdf(V, P)).sum(1).numpy()
+
+    return motion, sdf, wrist, inside
+
+
+def test_hands_deep_in_the_object_are_turned_out_at_the_wrist():
+    """A block just below the hanging right hand's wrist holds its fingers: the turn-out
+    leaves far less of the hand inside by turning the wrist alone; a frame where the block is
+    away is left as it was."""
+    from arthoi.body import load_body_model
+    from arthoi.config import Stage2Config
+    from arthoi.stage2.optimise import turn_hands_out
+
+    body = load_body_model("anny")
+    T = 2
+    poses = np.tile(np.eye(4), (T, 1, 1))
+    poses[1, :3, 3] = [5.0, 0.0, 0.0]  # the block elsewhere on frame 1
+    motion, sdf, wrist, inside = _hand_in_a_block(body, poses)
+    P = torch.as_tensor(poses, dtype=torch.float32)
+    cfg = Stage2Config()
+    with torch.no_grad():
+        out0 = body.forward(motion.params)
 
     before = inside(motion.params)
     assert before[0] > 1.0 and before[1] == 0.0  # > 1 m of summed depth: the fingers are in
@@ -668,35 +683,21 @@ def test_a_run_of_deep_frames_gets_one_turn():
     frame: each frame's turn stays within the fine grid around one turn for the run (turns
     chosen frame by frame jump between rotations of equal depth, and the landmark smoothness
     then moves the arm), and still leaves far less of the hand inside."""
-    import trimesh
     from scipy.spatial.transform import Rotation
 
     from arthoi.body import load_body_model
     from arthoi.config import Stage2Config
     from arthoi.stage2.optimise import turn_hands_out
-    from arthoi.stage2.sdf import ObjectSDF
 
     body = load_body_model("anny")
     T = 6
-    motion = _standing_motion(body, T)
-    hand = torch.as_tensor(body.hand_vertex_ids("right"))
-    wrist = body.joint_index(body.hand_joint_names("right")[0])
-    with torch.no_grad():
-        w = body.forward(motion.params).joints[0, wrist].numpy()
-    block = trimesh.creation.box((0.4, 0.4, 0.3))
-    block.apply_translation([w[0], w[1], w[2] - 0.03 - 0.15])
-    sdf = ObjectSDF.from_meshes(None, block, spacing=0.005)
     poses = np.tile(np.eye(4), (T, 1, 1))
     rng = np.random.default_rng(3)
     poses[:5, :3, 3] = rng.uniform(-0.04, 0.04, (5, 3))  # the block jitters on frames 0-4
     poses[5, :3, 3] = [5.0, 0.0, 0.0]  # and is away on frame 5
+    motion, sdf, wrist, inside = _hand_in_a_block(body, poses)
     P = torch.as_tensor(poses, dtype=torch.float32)
     cfg = Stage2Config()
-
-    def inside(params):
-        with torch.no_grad():
-            V = body.forward(params, vertex_ids=hand).vertices
-        return torch.relu(cfg.collision_margin_m - sdf(V, P)).sum(1).numpy()
 
     before = inside(motion.params)
     assert (before[:5] > 0.5).all() and before[5] == 0.0
