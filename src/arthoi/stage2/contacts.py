@@ -223,10 +223,10 @@ def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
     residual over the grasp (a part whose reconstructed motion drifts on after the hand let
     go; a hand hidden behind the part, its keypoints guessed, is not evidence that it let
     go), and while the hand is not near the point in 3D (``close`` [T] bool, if given: a
-    hidden hand that left a part whose reconstructed motion goes on); then the hold grows
-    at each end the trimming left where it was, while the hand stays at the held point, its residual at most ``release_px``
-    above the hold's at that end, for at most ``max_frames`` frames each way, and while it
-    is near the point in 3D (a hand coming toward the camera onto the handle stays on its
+    hidden hand that left a part whose reconstructed motion goes on); then the hold grows,
+    at each end the trimming left where it was, while the hand stays at the held point, its
+    residual at most ``release_px`` above the hold's at that end, for at most ``max_frames``
+    frames each way, and while it is near the point in 3D (a hand coming toward the camera onto the handle stays on its
     image long before it arrives); a frame where the hand is not seen ends it."""
     T = len(residual)
     close = np.ones(T, bool) if close is None else close
@@ -246,14 +246,14 @@ def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
     s, e = start, end
     # An end the trimming moved stays: the residual creeping up frame by frame would let
     # the extension walk back over the frames the trimming took (box_0's left hand).
-    near = residual[start:start + 3] if start == grasp[0] else []
-    near = near[np.isfinite(near)] if len(near) else near
+    near = residual[start:start + 3] if start == grasp[0] else np.empty(0)
+    near = near[np.isfinite(near)]
     if len(near):
         limit = float(np.median(near)) + release_px
         while s > 0 and start - s < max_frames and residual[s - 1] <= limit and close[s - 1]:
             s -= 1
-    far = residual[max(start, end - 3):end] if end == grasp[1] else []
-    far = far[np.isfinite(far)] if len(far) else far
+    far = residual[max(start, end - 3):end] if end == grasp[1] else np.empty(0)
+    far = far[np.isfinite(far)]
     if len(far):
         limit = float(np.median(far)) + release_px
         while e < T and e - end < max_frames and residual[e] <= limit and close[e]:
