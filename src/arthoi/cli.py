@@ -91,7 +91,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         return run_stage2_bench(args.suite, ablations=args.ablations, json_path=args.json,
                                 scenes_dir=args.scenes, categories=args.categories,
-                                object_source=args.object, config=load_config(args.config))
+                                object_source=args.object, config=load_config(args.config),
+                                cache_dir=args.cache)
     if args.what == "perception":
         from arthoi.bench.perception import run_perception_bench
 
@@ -156,6 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
                                     "(default bench-scenes/SUITE; made once, then reused)")
     b.add_argument("--config", help="stage1, stage2: a config file (as for run) that every "
                                     "variant starts from")
+    b.add_argument("--cache", help="stage2: keep Stage I's and the joint optimisation's "
+                                   "results in this folder and reuse those whose scene, "
+                                   "settings (but Stage II's) and code (but Stage II's) are "
+                                   "unchanged")
     b.set_defaults(func=_cmd_bench)
     return p
 

@@ -167,10 +167,14 @@ def gt_object(scene_dir: Path):
 
 def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | None = None,
                      scenes_dir: str | None = None, categories: list[str] | None = None,
-                     object_source: str = "stage1", config=None, log=print) -> int:
+                     object_source: str = "stage1", config=None, log=print,
+                     cache_dir: str | None = None) -> int:
     """``object_source`` "stage1": Stage II on Stage I's reconstruction (the pipeline);
     "gt": on the ground-truth articulation (a diagnostic of Stage II alone; no single-stage
-    baseline, which needs Stage I)."""
+    baseline, which needs Stage I). ``cache_dir``: keep Stage I's and the joint
+    optimisation's results there and reuse those whose inputs, settings and code are
+    unchanged (``bench.stage1_cache``)."""
+    from arthoi.bench.stage1_cache import Stage1Cache
     from arthoi.bench.memory import peak_memory
     from arthoi.bench.stage1 import _table, result_metrics, summarise
     from arthoi.bench.suites import ensure_scenes, get_suite, scene_name
@@ -203,6 +207,7 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
             for v, rows in results.items()}})
 
     body = None
+    cache = Stage1Cache(cache_dir)
     for category, seed, path in scenes:
         if categories and category not in categories:
             continue
@@ -217,14 +222,25 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
         if object_source == "gt":
             s1, s1_metrics, rot = gt_object(path), {}, None
         else:
-            try:
-                s1 = reconstruct_object(scene, obs, base)
-            except ArticulationError as exc:
+            kept = cache.load_stage1(path, base)
+            refusal = None if kept is None or kept[0] is not None else kept[1]
+            if kept is not None and refusal is None:
+                s1, s1_metrics = kept
+                log(f"{name:18s} stage I: the kept result ({cache.folder})")
+            elif refusal is None:
+                try:
+                    s1 = reconstruct_object(scene, obs, base)
+                except ArticulationError as exc:
+                    refusal = str(exc)
+                    cache.save_stage1(path, base, error=refusal)
+                else:
+                    s1_metrics = result_metrics(s1, path)
+                    cache.save_stage1(path, base, s1, s1_metrics)
+            if refusal is not None:
                 for v in names:
-                    results[v].append((name, {"error": f"stage I: {exc}"}))
-                log(f"{name:18s} stage I refused: {str(exc)[:80]}")
+                    results[v].append((name, {"error": f"stage I: {refusal}"}))
+                log(f"{name:18s} stage I refused: {refusal[:80]}")
                 continue
-            s1_metrics = result_metrics(s1, path)
             rot = s1_metrics["rotation_error_deg"]
         ref = Reference(path, scene, obs, body)
         with peak_memory() as mem:
@@ -246,7 +262,10 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
                 f"{m['penetration_pct']:.2f}% slide {m['foot_sliding_cm']:.3f} cm MPJPE "
                 f"{m['mpjpe_cm']:.1f} (init {m['initial_mpjpe_cm']:.1f}) {m['time_s']:.1f} s")
         if with_jo:
-            m = evaluate_joint_optimisation(ref, path, scene, obs, base, body)
+            m = cache.load_joint_optimisation(path, base)
+            if m is None:
+                m = evaluate_joint_optimisation(ref, path, scene, obs, base, body)
+                cache.save_joint_optimisation(path, base, m)
             results["joint_optimisation"].append((name, m))
             rot_jo = m.get("rotation_error_deg")  # 0.0 for a prismatic joint: not "missing"
             log(f"{name:18s} joint_optimisation contact {m.get('contact_pct', float('nan')):.1f}%"
