@@ -66,10 +66,33 @@ def test_results_round_trip(tmp_path):
     other.stage1.tau_f *= 2
     cache.save_stage1(d, other, error="no motion")
     assert cache.load_stage1(d, other) == (None, "no motion")
-    cache.save_joint_optimisation(d, cfg, {"contact_pct": 12.5, "rotation_error_deg": 3.4})
-    assert cache.load_joint_optimisation(d, cfg) == {"contact_pct": 12.5,
-                                                     "rotation_error_deg": 3.4}
+    offsets = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.02, 0.0, 0.0]])
+    cache.save_joint_optimisation(d, cfg, {"offsets": offsets, "rotation_error_deg": 3.4,
+                                           "time_s": 60.0})
+    jo = cache.load_joint_optimisation(d, cfg)
+    assert jo["rotation_error_deg"] == 3.4 and jo["time_s"] == 60.0
+    np.testing.assert_array_equal(jo["offsets"], offsets)
     # Without a folder nothing is kept.
     none = Stage1Cache(None)
     none.save_stage1(d, cfg, result, {})
     assert none.load_stage1(d, cfg) is None
+
+
+def test_joint_optimisation_metrics_move_the_initial_motion_by_the_offsets():
+    from arthoi.bench.stage2 import joint_optimisation_metrics
+
+    seen = {}
+
+    def metrics(body, V, J):
+        seen["V"], seen["J"] = V, J
+        return {"contact_pct": 50.0}
+
+    ref = SimpleNamespace(joints=np.zeros((2, 4, 3)), vertices=np.ones((2, 5, 3)),
+                          metrics=metrics)
+    m = joint_optimisation_metrics(ref, None, {"offsets": [[0, 0, 0], [0.1, 0, 0]],
+                                               "rotation_error_deg": 2.0, "time_s": 9.0})
+    assert m == {"contact_pct": 50.0, "rotation_error_deg": 2.0, "time_s": 9.0}
+    np.testing.assert_allclose(seen["J"][1], [[0.1, 0, 0]] * 4)
+    np.testing.assert_allclose(seen["V"][0], np.ones((5, 3)))
+    assert joint_optimisation_metrics(ref, None, {"error": "no motion", "time_s": 1.0}) == {
+        "error": "no motion", "time_s": 1.0}

@@ -11,7 +11,9 @@ a change that could alter it.
 
 Kept per scene and key: ``<scene>-<key>-stage1.npz`` (labels [N] bool, joint type, part poses
 [T, 4, 4]) with the Stage-I metrics against the truth, or the refusal's message;
-``<scene>-<key>-joint_optimisation.json``, the joint optimisation's metrics.
+``<scene>-<key>-joint_optimisation.json``, the joint optimisation's result
+(``bench.stage2.joint_optimisation_result``: the offsets it moved the human by, its Stage I
+rotation error and time, or its refusal); the human metrics are measured again from it.
 """
 
 from __future__ import annotations
@@ -124,15 +126,16 @@ class Stage1Cache:
                   info=np.array(json.dumps({"metrics": metrics}, default=_to_jsonable)))
 
     def load_joint_optimisation(self, scene_dir: Path, config) -> dict | None:
-        """The joint optimisation's metrics as kept (None when not kept)."""
+        """The joint optimisation's result as kept (None when not kept)."""
         if self.folder is None:
             return None
         path = self._path(scene_dir, config, "joint_optimisation", ".json")
         return json.loads(path.read_text()) if path.exists() else None
 
-    def save_joint_optimisation(self, scene_dir: Path, config, metrics: dict) -> None:
+    def save_joint_optimisation(self, scene_dir: Path, config, result: dict) -> None:
+        """Keep the joint optimisation's result (``joint_optimisation_result``'s)."""
         if self.folder is None:
             return
         from arthoi.io import write_json
 
-        write_json(self._path(scene_dir, config, "joint_optimisation", ".json"), metrics)
+        write_json(self._path(scene_dir, config, "joint_optimisation", ".json"), result)

@@ -131,10 +131,10 @@ def mpjpe_better(rows: list[tuple[str, dict]]) -> dict:
     return {"better": len(both) - len(worse), "scenes": len(both), "worse": worse}
 
 
-def evaluate_joint_optimisation(ref: Reference, scene_dir: Path, scene, obs, config,
-                                body) -> dict:
-    """The single-stage baseline: Stage I with the human coupled in; the body is the initial
-    motion moved by the per-frame offsets that optimisation found."""
+def joint_optimisation_result(scene_dir: Path, scene, obs, config) -> dict:
+    """The single-stage baseline: Stage I with the human coupled in. Returns the per-frame
+    offsets [T, 3] (world) it moved the initial motion by (None: none), its Stage I rotation
+    error and time, or its refusal (``error``)."""
     from arthoi.bench.stage1 import result_metrics
     from arthoi.stage1.pipeline import ArticulationError, reconstruct_object
 
@@ -146,10 +146,19 @@ def evaluate_joint_optimisation(ref: Reference, scene_dir: Path, scene, obs, con
     except ArticulationError as exc:
         return {"error": str(exc), "time_s": time.perf_counter() - t0}
     dt = time.perf_counter() - t0
-    off = (np.zeros((len(ref.joints), 3)) if r.human_offsets is None
-           else np.asarray(r.human_offsets))
+    return {"offsets": None if r.human_offsets is None else np.asarray(r.human_offsets),
+            "rotation_error_deg": result_metrics(r, scene_dir)["rotation_error_deg"],
+            "time_s": dt}
+
+
+def joint_optimisation_metrics(ref: Reference, body, result: dict) -> dict:
+    """The baseline's human metrics: the initial motion moved by its offsets."""
+    if "error" in result:
+        return dict(result)
+    off = (np.zeros((len(ref.joints), 3)) if result["offsets"] is None
+           else np.asarray(result["offsets"], np.float64))
     m = ref.metrics(body, ref.vertices + off[:, None], ref.joints + off[:, None])
-    m.update(rotation_error_deg=result_metrics(r, scene_dir)["rotation_error_deg"], time_s=dt)
+    m.update(rotation_error_deg=result["rotation_error_deg"], time_s=result["time_s"])
     return m
 
 
@@ -262,10 +271,11 @@ def run_stage2_bench(suite_name: str, ablations: bool = False, json_path: str | 
                 f"{m['penetration_pct']:.2f}% slide {m['foot_sliding_cm']:.3f} cm MPJPE "
                 f"{m['mpjpe_cm']:.1f} (init {m['initial_mpjpe_cm']:.1f}) {m['time_s']:.1f} s")
         if with_jo:
-            m = cache.load_joint_optimisation(path, base)
-            if m is None:
-                m = evaluate_joint_optimisation(ref, path, scene, obs, base, body)
-                cache.save_joint_optimisation(path, base, m)
+            jo = cache.load_joint_optimisation(path, base)
+            if jo is None:
+                jo = joint_optimisation_result(path, scene, obs, base)
+                cache.save_joint_optimisation(path, base, jo)
+            m = joint_optimisation_metrics(ref, body, jo)
             results["joint_optimisation"].append((name, m))
             rot_jo = m.get("rotation_error_deg")  # 0.0 for a prismatic joint: not "missing"
             log(f"{name:18s} joint_optimisation contact {m.get('contact_pct', float('nan')):.1f}%"
