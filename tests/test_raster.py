@@ -387,12 +387,15 @@ def test_peak_memory_sees_a_block_s_allocation_nested_or_sampled(monkeypatch):
     """200 MB touched and freed inside a block is its peak, though the block ends below it;
     an inner block sees only its own 100 MB, the outer block both; the sampling fallback
     sees an allocation held for 0.2 s."""
+    import gc
     import mmap
     import time
 
     import numpy as np
 
     import arthoi.bench.memory as memory
+
+    gc.collect()  # an earlier test's garbage freed inside a block would offset its figures
 
     def touch(mb):
         # Fresh pages from the kernel each time (a malloc could reuse resident memory that
@@ -407,11 +410,14 @@ def test_peak_memory_sees_a_block_s_allocation_nested_or_sampled(monkeypatch):
             touch(100).close()
     assert 190 <= outer["delta_mb"] < 400 and 90 <= inner["delta_mb"] < 190
     monkeypatch.setattr(memory, "_reset_kernel_peak", lambda: False)
+    # Against the resident size while the allocation is held, not the entry's: on a busy
+    # machine the process's other pages can shrink meanwhile (seen in CI: +139 MB of 200).
     with memory.peak_memory() as sampled:
         a = touch(200)
+        held_mb = memory._rss_bytes() / 2 ** 20
         time.sleep(0.2)
         a.close()
-    assert 190 <= sampled["delta_mb"] < 400
+    assert held_mb - 5 <= sampled["peak_mb"] < held_mb + 200
 
 
 def _cov(quats, scales):
