@@ -91,10 +91,11 @@ def moving_frames(states: np.ndarray, fraction: float, half_window: int = 1) -> 
     return out
 
 
-def hand_regions(keypoints, human_masks: np.ndarray, scale: float, min_radius: float
-                 ) -> np.ndarray:
+def hand_regions(keypoints, human_masks: np.ndarray, scale: float, min_radius: float,
+                 centres: np.ndarray | None = None) -> np.ndarray:
     """[T, 2, H, W] bool image region of each hand: a disk around its keypoints (radius
-    ``scale`` x their spread, at least ``min_radius`` px) within the human mask."""
+    ``scale`` x their spread, at least ``min_radius`` px) within the human mask, centred on
+    ``centres`` [T, 2, 2] (pixels) where given and finite, else on the keypoints' centre."""
     T, H, W = human_masks.shape
     out = np.zeros((T, 2, H, W), bool)
     yy, xx = np.mgrid[0:H, 0:W]
@@ -107,6 +108,8 @@ def hand_regions(keypoints, human_masks: np.ndarray, scale: float, min_radius: f
                 continue
             c = uv[ok].mean(0)
             r = max(scale * float(np.linalg.norm(uv[ok] - c, axis=1).max()), min_radius)
+            if centres is not None and np.isfinite(centres[t, k]).all():
+                c = centres[t, k]
             disk = (xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= r * r
             out[t, k] = disk & human_masks[t]
     return out
@@ -330,8 +333,9 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
         labels: [N] bool Stage-I moving part.
         poses: [T, 4, 4] Stage-I part motion.
         hand_joints: [T, 2, 3] the initial motion's hand centres (left, right), world: a
-            held point that travels far more than the hand holding it is refused (the
-            object's motion is then not what the hand did).
+            clearly seen hand's image region is centred on its projection, and a held point
+            that travels far more than the hand holding it is refused (the object's motion
+            is then not what the hand did).
         config: ``Stage2Config``.
         full_view: the whole object rendered with the part moved (``render_object``), if the
             caller has it.
@@ -346,10 +350,15 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
     visible = full.mask() & (full.part > 0.5)
     kernel = np.ones((2 * config.part_dilate_px + 1,) * 2, np.uint8)
     part_masks = np.stack([cv2.dilate(m.astype(np.uint8), kernel) > 0 for m in visible])
-    regions = hand_regions(obs.keypoints, obs.human_masks, config.hand_radius_scale,
-                           config.hand_min_radius_px)
-    pixels = (regions & part_masks[:, None]).reshape(T, 2, -1).sum(-1)
     centres, confidence = hand_centres_2d(obs.keypoints)
+    # A clearly seen hand's region is centred on the fitted body's hand: on the standard
+    # suite it lies nearer the true palm than the keypoints' centre for 15 of 16 clear hands
+    # (median 1-4 px against 3-9 px); a hidden hand's body follows a guessed arm.
+    body_uv = camera.project(hand_joints.reshape(-1, 3))[0].reshape(T, 2, 2)
+    body_uv[confidence < config.hand_clear_confidence] = np.nan
+    regions = hand_regions(obs.keypoints, obs.human_masks, config.hand_radius_scale,
+                           config.hand_min_radius_px, body_uv)
+    pixels = (regions & part_masks[:, None]).reshape(T, 2, -1).sum(-1)
     moving = moving_frames(progress(poses, part.means[::max(len(part) // 500, 1)]),
                            config.state_moving_fraction, config.moving_window_frames)
     inv = invert_se3(np.asarray(poses, np.float64))
