@@ -596,6 +596,34 @@ def test_first_touch_finds_the_grip_behind_a_hand_seen_at_a_grazing_angle():
     assert out[0] / np.linalg.norm(out[0]) == pytest.approx([0, 0, 1], abs=0.05)
 
 
+def test_a_hand_region_is_centred_where_asked_else_on_its_keypoints():
+    """The contact region is a disk of the keypoints' spread; centred on a given centre (a
+    clear hand's fitted body) where one is given, else on the keypoints' centre."""
+    from arthoi.stage2.contacts import _HAND_LANDMARKS, hand_regions
+
+    T, H, W = 2, 64, 80
+    uv = np.full((T, 33, 2), np.nan)
+    for side, c in (("left", (20.0, 30.0)), ("right", (60.0, 30.0))):
+        ids = list(_HAND_LANDMARKS[side])
+        uv[:, ids] = np.array(c) + np.array([[0, 0], [3, 0], [0, 3], [-3, 0]])
+    kp = _Keypoints(uv)
+    masks = np.ones((T, H, W), bool)
+    centres = np.full((T, 2, 2), np.nan)
+    centres[1, 0] = (26.0, 36.0)
+    out = hand_regions(kp, masks, 2.0, 4.0, centres)
+    plain = hand_regions(kp, masks, 2.0, 4.0)
+    yy, xx = np.mgrid[0:H, 0:W]
+
+    def centre(m):
+        return np.array([xx[m].mean(), yy[m].mean()])
+
+    keypoint_centre = uv[0, list(_HAND_LANDMARKS["left"])].mean(0)
+    assert np.allclose(centre(out[0, 0]), keypoint_centre, atol=0.3)
+    assert np.allclose(centre(out[1, 0]), (26.0, 36.0), atol=0.3)
+    assert out[1, 0].sum() == pytest.approx(plain[1, 0].sum(), rel=0.05)  # same radius
+    assert (out[:, 1] == plain[:, 1]).all() and (out[0] == plain[0]).all()
+
+
 def test_gap_across_the_line_of_sight():
     """A hand's distance from its held point, whole or (depth a guess) across the line of
     sight only."""
