@@ -353,7 +353,7 @@ def find_contacts(obs, camera, gaussians, labels: np.ndarray, poses: np.ndarray,
     centres, confidence = hand_centres_2d(obs.keypoints)
     # A clearly seen hand's region is centred on the fitted body's hand: on the standard
     # suite it lies nearer the true palm than the keypoints' centre for 15 of 16 clear hands
-    # (median 1-4 px against 3-9 px); a hidden hand's body follows a guessed arm.
+    # (median 1.7-5.7 px against 2.9-8.9 px); a hidden hand's body follows a guessed arm.
     body_uv = camera.project(hand_joints.reshape(-1, 3))[0].reshape(T, 2, 2)
     body_uv[confidence < config.hand_clear_confidence] = np.nan
     regions = hand_regions(obs.keypoints, obs.human_masks, config.hand_radius_scale,
