@@ -229,8 +229,9 @@ def hold_span(residual: np.ndarray, start: int, end: int, release_px: float,
     hidden hand that left a part whose reconstructed motion goes on); then the hold grows,
     at each end the trimming left where it was, while the hand stays at the held point, its
     residual at most ``release_px`` above the hold's at that end, for at most ``max_frames``
-    frames each way, and while it is near the point in 3D (a hand coming toward the camera onto the handle stays on its
-    image long before it arrives); a frame where the hand is not seen ends it."""
+    frames each way, and while it is near the point in 3D (a hand coming toward the camera
+    onto the handle stays on its image long before it arrives); a frame where the hand is
+    not seen ends it."""
     T = len(residual)
     close = np.ones(T, bool) if close is None else close
     grasp = (start, end)
