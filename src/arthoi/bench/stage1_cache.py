@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from arthoi.perception.cache import file_digest
+
 # Stage II's own modules: Stage I does not import them (``stage2.sdf`` it does).
 _STAGE2_ONLY = ("stage2/contacts.py", "stage2/optimise.py", "stage2/pipeline.py",
                 "bench/stage2.py", "bench/stage1_cache.py")
@@ -46,14 +48,6 @@ class CachedStage1:
     joint: CachedJoint
 
 
-def _update(h, name: str, path: Path) -> None:
-    """Feed a file's name and content to the hash ``h``."""
-    h.update(name.encode() + b"\0")
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-
-
 def code_hash() -> str:
     """Hash of the package's source that Stage I's results may depend on."""
     import arthoi
@@ -63,7 +57,7 @@ def code_hash() -> str:
     for path in sorted(root.rglob("*.py")):
         rel = path.relative_to(root).as_posix()
         if rel not in _STAGE2_ONLY:
-            _update(h, rel, path)
+            h.update(f"{rel}\0{file_digest(path)}\0".encode())
     return h.hexdigest()
 
 
@@ -75,7 +69,7 @@ def cache_key(scene_dir: str | Path, config, code: str | None = None) -> str:
     for path in sorted(p for p in scene_dir.rglob("*") if p.is_file()):
         rel = path.relative_to(scene_dir)
         if rel.parts[0] not in ("gt", "priors"):
-            _update(h, rel.as_posix(), path)
+            h.update(f"{rel.as_posix()}\0{file_digest(path)}\0".encode())
     settings = {k: v for k, v in config.to_dict().items() if k != "stage2"}
     h.update(json.dumps(settings, sort_keys=True, default=str).encode())
     h.update((code or code_hash()).encode())
