@@ -298,6 +298,61 @@ def test_reseeding_fills_regions_that_lose_their_tracks():
     assert vis[8:].mean() > 0.9  # earlier, their templates reach past the image border
 
 
+def _square_clip(T: int = 12, step=(0.9, 0.35)):
+    """A textured square sliding by ``step`` px a frame over a static textured background."""
+    bg, fg = _texture(6), _texture(7)
+    frames = []
+    for t in range(T):
+        M = np.float32([[1, 0, step[0] * t], [0, 1, step[1] * t]])
+        moved = cv2.warpAffine(fg, M, (W, H), flags=cv2.INTER_CUBIC,
+                               borderMode=cv2.BORDER_REFLECT)
+        inside = cv2.warpAffine(np.pad(np.ones((44, 44), np.float32), ((20, 32), (14, 38))),
+                                M, (W, H), flags=cv2.INTER_NEAREST) > 0.5
+        frames.append(_rgb(np.where(inside, moved, bg)))
+    return np.stack(frames), np.asarray(step)
+
+
+def test_tracks_lost_at_the_end_are_bridged_from_the_end_backward():
+    """Tracks on the sliding square, marked lost from frame 6 on with a prediction at the end
+    that is right, 2.5 px off, or left behind on the background: the first two are verified
+    again from the end (the second by the steady offset's second seed), the third is not; a
+    track lost before it had moved ``bridge_motion_px`` is not bridged either."""
+    from arthoi.perception.tracks import _Images, _Tracker
+
+    frames, step = _square_clip()
+    T = len(frames)
+    ys, xs = np.mgrid[26:58:5, 20:52:5]
+    q0 = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    truth = q0[None] + step * np.arange(T)[:, None, None]
+    cfg = TrackConfig(reseed_every=0)
+    tracker = _Tracker(_Images.from_frames(frames, cfg, None), cfg)
+    tracker.add(np.concatenate([np.zeros((len(q0), 1)), q0], 1), min_texture=False)
+    tracker.run(tracker.new_ids)
+    assert tracker.visible.all()
+    n = len(q0)
+    right, off, behind, early = (np.arange(n) % 5 == k for k in range(4))
+    lost = right | off | behind
+    tracker.visible[6:, lost] = False
+    tracker.visible[2:, early] = False  # had moved 1.9 px
+    tracker.xy[-1, off] += np.array([2.0, -1.5])
+    tracker.xy[-1, behind] = q0[behind]
+    tracker.xy[-1, early] = truth[-1, early]
+    tracker.bridge()
+    out = tracker.result()
+    assert out.xy.shape == (T, n, 2)
+    err = np.linalg.norm(out.xy[-1] - truth[-1], axis=-1)
+    assert out.visible[-1, right].all() and err[right].max() < 0.3
+    assert out.visible[-1, off].mean() > 0.8 and np.median(err[off & out.visible[-1]]) < 0.3
+    assert not out.visible[-1, behind].any() and not out.visible[-1, early].any()
+    assert out.visible[-1, ~(lost | early)].all()
+
+
+def test_bridge_settings_are_checked():
+    for bad in (dict(bridge_px=0.0), dict(bridge_frames=0), dict(bridge_motion_px=-1.0)):
+        with pytest.raises(ArthoiError, match="bridge"):
+            TrackConfig(**bad).validate()
+
+
 def test_import_is_light():
     code = ("import sys, arthoi.perception.tracks, arthoi.bench.perception_gt; "
             "print(sorted(m for m in ('cv2', 'torch', 'scipy', 'imageio') if m in sys.modules))")

@@ -177,6 +177,19 @@ class TrackConfig:
     reseed_every: int = 8
     """On grid runs, every this many frames, seed new tracks (tracked forward and backward) in
     grid cells of the tracked region left without a visible track; 0 disables."""
+    bridge_lost: bool = True
+    """Follow each track lost at the end of the clip backward from where it is predicted
+    there, with a template taken there, and continue it as that backward track where the two
+    meet (``perception.tracks``, step 6): a door turned far from the template a track was last
+    verified with is verified again from the other end."""
+    bridge_px: float = 1.0
+    """The backward track meets the lost one where both are verified and within this many
+    pixels..."""
+    bridge_frames: int = 2
+    """... on this many of their common frames nearest the loss (none further apart)..."""
+    bridge_motion_px: float = 2.0
+    """... at a point that had by then moved at least this far from where it started (two
+    surfaces that lay there while both stood still are not told apart)."""
 
     def validate(self) -> None:
         if self.backend not in ("opencv", "cotracker"):
@@ -223,6 +236,9 @@ class TrackConfig:
             raise ArthoiError("tracks.max_shape_change must be > 0")
         if not 1 < self.reanchor_stretch <= self.max_affine_stretch:
             raise ArthoiError("tracks.reanchor_stretch must be in (1, max_affine_stretch]")
+        if self.bridge_px <= 0 or self.bridge_frames < 1 or self.bridge_motion_px < 0:
+            raise ArthoiError("tracks.bridge_px must be > 0, bridge_frames >= 1 and "
+                              "bridge_motion_px >= 0")
         if self.reseed_every < 0:
             raise ArthoiError("tracks.reseed_every must be >= 0 (0 disables re-seeding)")
 

@@ -31,6 +31,9 @@ The default tracker (:func:`track_points`) works per frame step t-1 -> t:
    2-3. A point covered by the arm for a few frames comes back when it reappears.
 5. On grid runs, grid cells of the tracked region left without a visible track are *re-seeded*
    every ``reseed_every`` frames; those tracks are followed forward and backward in time.
+6. *Bridge* the tracks lost at the end of the clip (``bridge_lost``): a fresh template where
+   each is predicted on the last frame is followed backward; where it meets the lost track
+   at a point that had already moved, the lost track continues as that backward track.
 
 Tracks seeded on a later frame (explicit queries or re-seeds) run forward to the end of the clip
 and backward to frame 0 with the same steps. Where a track is not visible its ``xy`` holds the
@@ -366,6 +369,8 @@ def track_points(frames: np.ndarray, queries: np.ndarray | None = None,
                              q.shape)
         tracker.add(q, min_texture=False)
         tracker.run(tracker.new_ids)
+    if cfg.bridge_lost:
+        tracker.bridge()
     return tracker.result()
 
 
@@ -614,6 +619,11 @@ class _Templates:
         for name in _TEMPLATE_FIELDS:
             getattr(self, name)[ids] = parts[name]
 
+    def keep(self, n: int) -> None:
+        """Drop every template after the first ``n``."""
+        for name in _TEMPLATE_FIELDS:
+            setattr(self, name, getattr(self, name)[:n])
+
     def extend(self, parts: dict[str, np.ndarray]) -> None:
         for name in _TEMPLATE_FIELDS:
             old = getattr(self, name)
@@ -648,6 +658,8 @@ class _Tracker:
         self.anchor_xy = np.zeros((0, 2))
         self.anchor_G = np.zeros((0, 2, 2))
         self.new_ids = np.zeros(0, np.int64)
+        self.new_from = np.zeros(0, np.int64)
+        """Indices into the last :meth:`add`'s queries of the tracks it kept (``new_ids``)."""
         self.flow_xy = np.zeros((0, 2))
         """[N, 2] each lost track's position carried along the dense flow since it was lost."""
         self._dis = None
@@ -659,6 +671,7 @@ class _Tracker:
         """Append tracks for queries [n, 3] (t, x, y); with ``min_texture`` flat ones are
         dropped. Their ids are left in ``new_ids``."""
         built, keep = [], []
+        self.new_from = np.zeros(0, np.int64)
         for t in np.unique(queries[:, 0]).astype(int):
             sel = np.flatnonzero(queries[:, 0] == t)
             parts = self._build(t, queries[sel, 1:])
@@ -669,7 +682,8 @@ class _Tracker:
         if not built:
             self.new_ids = np.zeros(0, np.int64)
             return
-        q = queries[np.concatenate(keep)]
+        self.new_from = np.concatenate(keep)
+        q = queries[self.new_from]
         self.templates.extend({k: np.concatenate([b[k] for b in built]) for k in built[0]})
         n0, n = len(self.query), len(q)
         self.query = np.concatenate([self.query, q])
@@ -699,6 +713,69 @@ class _Tracker:
             return grid
         dist, _ = cKDTree(vis).query(grid, k=1)
         return grid[dist > step]
+
+    def bridge(self) -> None:
+        """Verify the tracks lost at the end of the clip from the end, backward (step 6).
+
+        A surface that turns far (a door opening) stops matching the template a track was
+        last verified with, and its prediction, carried by the neighbours, is never verified
+        again. Each such track gets a fresh template where it is predicted on the last frame,
+        followed backward with the usual steps (only to a few frames before the lost track
+        was last verified). Where that backward track meets the lost one (both verified,
+        within ``bridge_px`` on the ``bridge_frames`` of their common frames nearest the
+        loss), at a point that had by then moved at least ``bridge_motion_px`` from where it
+        started, they are the same point: verified from each end, and the motion rules out
+        another surface that lay there while both stood still (a drawer's front and the body
+        beside it before it slides). The lost track then takes the backward track's
+        positions and visibility after their last common frame. A backward track that keeps
+        a steady offset from the lost one (the prediction was a few pixels off) has followed
+        a neighbouring point of the same surface: the offset, carried to the last frame by
+        its warp, places a second seed, judged the same way. The backward tracks themselves
+        are dropped.
+        """
+        cfg = self.cfg
+        n, end = len(self.query), self.T - 1
+        ids = np.arange(n)
+        lost = ids[(self.query[:, 0] < end) & ~self.visible[end] & self.visible.any(0)]
+        seeds = self.xy[end, lost]
+        for _ in range(2):
+            inside = self._inside(seeds)
+            lost, seeds = lost[inside], seeds[inside]
+            if len(lost) == 0:
+                break
+            self.add(np.concatenate([np.full((len(lost), 1), end), seeds], 1),
+                     min_texture=True)
+            back, lost = self.new_ids, lost[self.new_from]
+            # Followed back only as far as the meeting needs (a few frames before each lost
+            # track was last verified), in groups of tracks that need about as far: a track
+            # on the person at the end would otherwise be searched for on every frame.
+            last = np.array([np.flatnonzero(self.visible[:, k])[-1] for k in lost])
+            reach = np.maximum(last - 2 * cfg.bridge_frames - 2, 0) // 8 * 8
+            for lo in np.unique(reach):
+                self._sweep(back[reach == lo], list(range(end, int(lo) - 1, -1)))
+            retry, again = [], []
+            for k, b in zip(lost, back):
+                common = np.flatnonzero(self.visible[:, k] & self.visible[:, b])
+                common = common[-cfg.bridge_frames:]
+                if len(common) < cfg.bridge_frames or np.linalg.norm(
+                        self.xy[common[-1], k] - self.query[k, 1:]) < cfg.bridge_motion_px:
+                    continue
+                d = self.xy[common, k] - self.xy[common, b]
+                if (np.linalg.norm(d, axis=1) <= cfg.bridge_px).all():
+                    after = slice(common[-1] + 1, self.T)
+                    for arr in (self.xy, self.visible, self.conf, self.affine):
+                        arr[after, k] = arr[after, b]
+                elif np.ptp(d, axis=0).max() <= cfg.bridge_px \
+                        and np.linalg.norm(d[-1]) <= cfg.template_radius:
+                    retry.append(k)
+                    again.append(self.xy[end, b] + _inv2(self.affine[common[-1], b][None])[0]
+                                 @ d[-1])
+            lost, seeds = np.asarray(retry, np.int64), np.asarray(again).reshape(-1, 2)
+        self.query, self.xy, self.visible = self.query[:n], self.xy[:, :n], self.visible[:, :n]
+        self.conf, self.affine = self.conf[:, :n], self.affine[:, :n]
+        for name in ("anchor", "anchor_xy", "anchor_G", "flow_xy"):
+            setattr(self, name, getattr(self, name)[:n])
+        self.templates.keep(n)
 
     # -- sweeps --------------------------------------------------------------------------------
 
