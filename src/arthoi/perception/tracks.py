@@ -735,8 +735,8 @@ class _Tracker:
         """
         cfg = self.cfg
         n, end = len(self.query), self.T - 1
-        ids = np.arange(n)
-        lost = ids[(self.query[:, 0] < end) & ~self.visible[end] & self.visible.any(0)]
+        lost = np.flatnonzero((self.query[:, 0] < end) & ~self.visible[end]
+                              & self.visible.any(0))
         seeds = self.xy[end, lost]
         for _ in range(2):
             inside = self._inside(seeds)
