@@ -312,11 +312,12 @@ def _square_clip(T: int = 12, step=(0.9, 0.35)):
     return np.stack(frames), np.asarray(step)
 
 
-def test_tracks_lost_at_the_end_are_bridged_from_the_end_backward():
-    """Tracks on the sliding square, marked lost from frame 6 on with a prediction at the end
-    that is right, 2.5 px off, or left behind on the background: the first two are verified
-    again from the end (the second by the steady offset's second seed), the third is not; a
-    track lost before it had moved ``bridge_motion_px`` is not bridged either."""
+def test_lost_tracks_are_bridged_from_a_fresh_template_backward():
+    """Tracks on the sliding square, marked lost from frame 6 on with predictions that are
+    right, 2.5 px off, or left behind on the background: the first two are verified again
+    from a template taken after the loss and followed to the end (the second by the steady
+    offset's second seed), the third is not; a track lost before it had moved
+    ``bridge_motion_px`` is not bridged either."""
     from arthoi.perception.tracks import _Images, _Tracker
 
     frames, step = _square_clip()
@@ -334,9 +335,13 @@ def test_tracks_lost_at_the_end_are_bridged_from_the_end_backward():
     lost = right | off | behind
     tracker.visible[6:, lost] = False
     tracker.visible[2:, early] = False  # had moved 1.9 px
-    tracker.xy[-1, off] += np.array([2.0, -1.5])
-    tracker.xy[-1, behind] = q0[behind]
-    tracker.xy[-1, early] = truth[-1, early]
+    # The right tracks' predictions drift after the fresh template's frame (5 + bridge_gap):
+    # from there on the bridged tracks follow the fresh template, not the prediction.
+    drift = np.maximum(np.arange(T) - 5 - cfg.bridge_gap, 0)[:, None, None] * [0.6, 0.0]
+    tracker.xy[:, right] = truth[:, right] + drift
+    tracker.xy[6:, off] = truth[6:, off] + np.array([2.0, -1.5])
+    tracker.xy[6:, behind] = q0[behind]
+    tracker.xy[2:, early] = truth[2:, early]
     tracker.bridge()
     out = tracker.result()
     assert out.xy.shape == (T, n, 2)
@@ -348,7 +353,8 @@ def test_tracks_lost_at_the_end_are_bridged_from_the_end_backward():
 
 
 def test_bridge_settings_are_checked():
-    for bad in (dict(bridge_px=0.0), dict(bridge_frames=0), dict(bridge_motion_px=-1.0)):
+    for bad in (dict(bridge_px=0.0), dict(bridge_frames=0), dict(bridge_motion_px=-1.0),
+                dict(bridge_gap=0), dict(bridge_rounds=0)):
         with pytest.raises(ArthoiError, match="bridge"):
             TrackConfig(**bad).validate()
 

@@ -169,6 +169,9 @@ class TrackConfig:
     max_shape_change: float = 0.2
     """Largest change of the template's affine warp in one refinement (spectral norm of
     A_new A_start^-1 - I) that is accepted."""
+    affine_velocity: bool = True
+    """Predict each visible track's template warp on the next frame by repeating its last
+    step's change (a surface turning fast); off: the last frame's warp."""
     reanchor_stretch: float = 1.3
     """When a track's template warp stretches beyond this (largest singular value or its
     inverse), the template is re-taken on the current frame (the surface has turned)."""
@@ -178,10 +181,16 @@ class TrackConfig:
     """On grid runs, every this many frames, seed new tracks (tracked forward and backward) in
     grid cells of the tracked region left without a visible track; 0 disables."""
     bridge_lost: bool = True
-    """Follow each track lost at the end of the clip backward from where it is predicted
-    there, with a template taken there, and continue it as that backward track where the two
-    meet (``perception.tracks``, step 6): a door turned far from the template a track was last
-    verified with is verified again from the other end."""
+    """Follow each track lost at the end of the clip backward from where it is predicted a
+    few frames after its loss, with a template taken there, and continue it with that
+    template where the two meet (``perception.tracks``, step 6): a door turned far from the
+    template a track was last verified with is verified again from a fresh one."""
+    bridge_gap: int = 3
+    """Frames after a track was last verified where its fresh template is taken; doubled at
+    each try that does not meet."""
+    bridge_rounds: int = 3
+    """Rounds of bridging (a bridged track lost again is bridged again in the next); the
+    last seeds every track still lost from the end of the clip."""
     bridge_px: float = 1.0
     """The backward track meets the lost one where both are verified and within this many
     pixels..."""
@@ -236,9 +245,10 @@ class TrackConfig:
             raise ArthoiError("tracks.max_shape_change must be > 0")
         if not 1 < self.reanchor_stretch <= self.max_affine_stretch:
             raise ArthoiError("tracks.reanchor_stretch must be in (1, max_affine_stretch]")
-        if self.bridge_px <= 0 or self.bridge_frames < 1 or self.bridge_motion_px < 0:
-            raise ArthoiError("tracks.bridge_px must be > 0, bridge_frames >= 1 and "
-                              "bridge_motion_px >= 0")
+        if self.bridge_px <= 0 or self.bridge_frames < 1 or self.bridge_motion_px < 0 \
+                or self.bridge_gap < 1 or self.bridge_rounds < 1:
+            raise ArthoiError("tracks.bridge_px must be > 0, bridge_frames, bridge_gap and "
+                              "bridge_rounds >= 1 and bridge_motion_px >= 0")
         if self.reseed_every < 0:
             raise ArthoiError("tracks.reseed_every must be >= 0 (0 disables re-seeding)")
 

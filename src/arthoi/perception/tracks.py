@@ -12,7 +12,8 @@ The default tracker (:func:`track_points`) works per frame step t-1 -> t:
    was seeded on) to frame t with an affine, photometrically normalised inverse-compositional
    Lucas–Kanade. Every frame is aligned to the same template, so errors do not accumulate
    along the chain (no drift), and the affine warp follows a surface that turns or
-   foreshortens (a door swinging open). The alignment is robust: pixels of the window whose
+   foreshortens (a door swinging open); it starts from the warp of the frame before with
+   that step's change repeated (``affine_velocity``). The alignment is robust: pixels of the window whose
    residual is an outlier (another surface beside an edge, a finger at its side) are left
    out of each step and of the NCC (``robust_sigmas``), and so are the pixels of known
    occluders (the person's mask, when given). Once the warp has stretched past
@@ -32,8 +33,10 @@ The default tracker (:func:`track_points`) works per frame step t-1 -> t:
 5. On grid runs, grid cells of the tracked region left without a visible track are *re-seeded*
    every ``reseed_every`` frames; those tracks are followed forward and backward in time.
 6. *Bridge* the tracks lost at the end of the clip (``bridge_lost``): a fresh template where
-   each is predicted on the last frame is followed backward; where it meets the lost track
-   at a point that had already moved, the lost track continues as that backward track.
+   each is predicted a few frames after its loss is followed backward; where it meets the
+   lost track at a point that had already moved, the lost track continues with that
+   template to the end (in rounds: a bridged track lost again is bridged again; the last
+   round seeds from the end of the clip).
 
 Tracks seeded on a later frame (explicit queries or re-seeds) run forward to the end of the clip
 and backward to frame 0 with the same steps. Where a track is not visible its ``xy`` holds the
@@ -715,67 +718,107 @@ class _Tracker:
         return grid[dist > step]
 
     def bridge(self) -> None:
-        """Verify the tracks lost at the end of the clip from the end, backward (step 6).
+        """Verify lost tracks again from a template taken where they are predicted (step 6).
 
         A surface that turns far (a door opening) stops matching the template a track was
         last verified with, and its prediction, carried by the neighbours, is never verified
-        again. Each such track gets a fresh template where it is predicted on the last frame,
-        followed backward with the usual steps (only to a few frames before the lost track
-        was last verified). Where that backward track meets the lost one (both verified,
-        within ``bridge_px`` on the ``bridge_frames`` of their common frames nearest the
-        loss), at a point that had by then moved at least ``bridge_motion_px`` from where it
-        started, they are the same point: verified from each end, and the motion rules out
-        another surface that lay there while both stood still (a drawer's front and the body
-        beside it before it slides). The lost track then takes the backward track's
-        positions and visibility after their last common frame. A backward track that keeps
-        a steady offset from the lost one (the prediction was a few pixels off) has followed
-        a neighbouring point of the same surface: the offset, carried to the last frame by
-        its warp, places a second seed, judged the same way. The backward tracks themselves
-        are dropped.
+        again. Each track lost at the end of the clip gets a fresh template where it is
+        predicted a few frames after it was last verified (``bridge_gap``), followed backward
+        with the usual steps to a few frames before that. Where that backward track meets
+        the lost one (both verified, within ``bridge_px`` on the ``bridge_frames`` of their
+        common frames nearest the loss), at a point that had by then moved at least
+        ``bridge_motion_px`` from where it started, they are the same point: verified from
+        each side of the gap, and the motion rules out another surface that lay there while
+        both stood still (a drawer's front and the body beside it before it slides). The lost
+        track then takes the backward track's positions after their last common frame, and
+        continues with the fresh template to the end of the clip; lost again, it is bridged
+        again in the next round. A backward track that keeps a steady offset from the lost
+        one (the prediction was a few pixels off) has followed a neighbouring point of the
+        same surface: the offset, carried to the seed's frame by its warp, places a second
+        seed, judged the same way. A track that does not meet is tried again with the gap
+        doubled (an arm may cover the point for a while); the last round tries every track
+        still lost from the end of the clip. The backward tracks themselves are dropped.
         """
         cfg = self.cfg
         n, end = len(self.query), self.T - 1
-        lost = np.flatnonzero((self.query[:, 0] < end) & ~self.visible[end]
-                              & self.visible.any(0))
-        seeds = self.xy[end, lost]
-        for _ in range(2):
-            inside = self._inside(seeds)
-            lost, seeds = lost[inside], seeds[inside]
+        # Per track: failed tries since the loss it was last tried for, and the loss last
+        # tried from the end of the clip (the last chance for that loss).
+        tries = np.zeros(n, np.int64)
+        tried_for = np.full(n, -1)
+        tried_end = np.full(n, -1)
+        for r in range(cfg.bridge_rounds):
+            lost = np.flatnonzero((self.query[:n, 0] < end) & ~self.visible[end, :n]
+                                  & self.visible[:, :n].any(0))
+            last = np.array([np.flatnonzero(self.visible[:, k])[-1] for k in lost], np.int64)
+            keep = tried_end[lost] != last
+            lost, last = lost[keep], last[keep]
             if len(lost) == 0:
                 break
-            self.add(np.concatenate([np.full((len(lost), 1), end), seeds], 1),
-                     min_texture=True)
-            back, lost = self.new_ids, lost[self.new_from]
+            tries[lost] = np.where(tried_for[lost] == last, tries[lost] + 1, 0)
+            tried_for[lost] = last
+            gap = cfg.bridge_gap * 2 ** np.minimum(tries[lost], 16)
+            start = np.full(len(lost), end) if r == cfg.bridge_rounds - 1 \
+                else np.minimum(last + gap, end)
+            tried_end[lost[start == end]] = last[start == end]
+            self._bridge_from(lost, start)
+        self.query, self.xy, self.visible = self.query[:n], self.xy[:, :n], self.visible[:, :n]
+        self.conf, self.affine = self.conf[:, :n], self.affine[:, :n]
+        for name in ("anchor", "anchor_xy", "anchor_G", "flow_xy"):
+            setattr(self, name, getattr(self, name)[:n])
+        self.templates.keep(n)
+
+    def _bridge_from(self, lost: np.ndarray, start: np.ndarray) -> None:
+        """One round of :meth:`bridge`: seed lost tracks ``lost`` at their predictions on
+        frames ``start``, follow the seeds back and link those that meet; the linked tracks
+        are followed on to the end of the clip."""
+        cfg = self.cfg
+        seeds = self.xy[start, lost]
+        links: list[tuple[int, int, int]] = []  # (lost track, backward track, last common frame)
+        for _ in range(2):
+            inside = self._inside(seeds)
+            lost, start, seeds = lost[inside], start[inside], seeds[inside]
+            if len(lost) == 0:
+                break
+            self.add(np.concatenate([start[:, None], seeds], 1), min_texture=True)
+            back, lost, start = self.new_ids, lost[self.new_from], start[self.new_from]
             # Followed back only as far as the meeting needs (a few frames before each lost
             # track was last verified), in groups of tracks that need about as far: a track
-            # on the person at the end would otherwise be searched for on every frame.
+            # on the person would otherwise be searched for on every frame.
             last = np.array([np.flatnonzero(self.visible[:, k])[-1] for k in lost])
             reach = np.maximum(last - 2 * cfg.bridge_frames - 2, 0) // 8 * 8
             for lo in np.unique(reach):
-                self._sweep(back[reach == lo], list(range(end, int(lo) - 1, -1)))
-            retry, again = [], []
-            for k, b in zip(lost, back):
-                common = np.flatnonzero(self.visible[:, k] & self.visible[:, b])
+                sel = back[reach == lo]
+                self._sweep(sel, list(range(int(start[reach == lo].max()), int(lo) - 1, -1)))
+            retry, again, at = [], [], []
+            for k, b, s in zip(lost, back, start):
+                common = np.flatnonzero(self.visible[:s + 1, k] & self.visible[:s + 1, b])
                 common = common[-cfg.bridge_frames:]
                 if len(common) < cfg.bridge_frames or np.linalg.norm(
                         self.xy[common[-1], k] - self.query[k, 1:]) < cfg.bridge_motion_px:
                     continue
                 d = self.xy[common, k] - self.xy[common, b]
                 if (np.linalg.norm(d, axis=1) <= cfg.bridge_px).all():
-                    after = slice(common[-1] + 1, self.T)
-                    for arr in (self.xy, self.visible, self.conf, self.affine):
-                        arr[after, k] = arr[after, b]
+                    links.append((int(k), int(b), int(common[-1])))
                 elif np.ptp(d, axis=0).max() <= cfg.bridge_px \
                         and np.linalg.norm(d[-1]) <= cfg.template_radius:
                     retry.append(k)
-                    again.append(self.xy[end, b] + _inv2(self.affine[common[-1], b][None])[0]
+                    at.append(s)
+                    again.append(self.xy[s, b] + _inv2(self.affine[common[-1], b][None])[0]
                                  @ d[-1])
-            lost, seeds = np.asarray(retry, np.int64), np.asarray(again).reshape(-1, 2)
-        self.query, self.xy, self.visible = self.query[:n], self.xy[:, :n], self.visible[:, :n]
-        self.conf, self.affine = self.conf[:, :n], self.affine[:, :n]
-        for name in ("anchor", "anchor_xy", "anchor_G", "flow_xy"):
-            setattr(self, name, getattr(self, name)[:n])
-        self.templates.keep(n)
+            lost, start = np.asarray(retry, np.int64), np.asarray(at, np.int64)
+            seeds = np.asarray(again).reshape(-1, 2)
+        if not links:
+            return
+        k, b, c = (np.array(v, np.int64) for v in zip(*links))
+        # Continued forward from its seed frame with the fresh template.
+        s = self.query[b, 0].astype(np.int64)
+        on = s < self.T - 1
+        if on.any():
+            self._sweep(b[on], list(range(int(s[on].min()), self.T)))
+        for kk, bb, cc in zip(k, b, c):
+            after = slice(cc + 1, self.T)
+            for arr in (self.xy, self.visible, self.conf, self.affine):
+                arr[after, kk] = arr[after, bb]
 
     # -- sweeps --------------------------------------------------------------------------------
 
@@ -847,8 +890,26 @@ class _Tracker:
         fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
         ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < cfg.fb_threshold_px)
         ok &= self._inside(p1.reshape(-1, 2))
-        self._refine_and_accept(ids[ok], t, p1.reshape(-1, 2)[ok].astype(np.float64),
-                                self.affine[tp, ids[ok]])
+        ids = ids[ok]
+        self._refine_and_accept(ids, t, p1.reshape(-1, 2)[ok].astype(np.float64),
+                                self._predict_affine(ids, tp, t))
+
+    def _predict_affine(self, ids: np.ndarray, tp: int, t: int) -> np.ndarray:
+        """Affine warps [n, 2, 2] of tracks ``ids`` (visible at tp) predicted at t: the last
+        step's change of warp repeated, A(tp) A(tpp)^-1 A(tp) with tpp one step before tp,
+        where the track was seen there and ``affine_velocity`` is on (a door turning fast
+        changes its image shape by a similar amount every frame), else A(tp)."""
+        A = self.affine[tp, ids].copy()
+        tpp = 2 * tp - t
+        if not self.cfg.affine_velocity or not 0 <= tpp < self.T or len(ids) == 0:
+            return A
+        seen = self.visible[tpp, ids]
+        D = A[seen] @ _inv2(self.affine[tpp, ids[seen]])
+        # A step of change larger than the refinement may make is not a trend.
+        calm = np.linalg.norm(D - np.eye(2), ord=2, axis=(1, 2)) <= self.cfg.max_shape_change
+        k = np.flatnonzero(seen)[calm]
+        A[k] = D[calm] @ A[k]
+        return A
 
     def _flow(self, tp: int, t: int) -> np.ndarray:
         """[2, H, W] float32 dense DIS optical flow (x, y) from frame tp to frame t."""
