@@ -352,6 +352,31 @@ def test_lost_tracks_are_bridged_from_a_fresh_template_backward():
     assert out.visible[-1, ~(lost | early)].all()
 
 
+def test_the_warp_is_predicted_with_its_last_steps_change():
+    """A track whose warp grew by 10 % on the last step is predicted to grow as much again
+    (in either direction of a sweep); not with ``affine_velocity`` off, not where it was
+    unseen the step before, not after a step larger than ``max_shape_change``."""
+    from arthoi.perception.tracks import _Images, _Tracker
+
+    frames, _ = _square_clip()
+    S = np.diag([1.1, 1.0])
+    for cfg in (TrackConfig(reseed_every=0), TrackConfig(reseed_every=0, affine_velocity=False)):
+        tracker = _Tracker(_Images.from_frames(frames, cfg, None), cfg)
+        tracker.add(np.array([[0, 30.0, 30.0], [0, 40.0, 40.0], [0, 35.0, 45.0]]),
+                    min_texture=False)
+        tracker.visible[:] = True
+        tracker.visible[3, 1] = False
+        tracker.affine[3], tracker.affine[4], tracker.affine[5] = np.eye(2), S, S @ S
+        tracker.affine[4, 2] = np.diag([1.5, 1.0])  # a jump, not a trend
+        on = cfg.affine_velocity
+        fwd = tracker._predict_affine(np.arange(3), 4, 5)
+        np.testing.assert_allclose(fwd[0], S @ S if on else S)
+        np.testing.assert_allclose(fwd[1], S)
+        np.testing.assert_allclose(fwd[2], np.diag([1.5, 1.0]))
+        back = tracker._predict_affine(np.arange(1), 4, 3)  # from frame 5 through 4 to 3
+        np.testing.assert_allclose(back[0], S @ np.linalg.inv(S @ S) @ S if on else S)
+
+
 def test_bridge_settings_are_checked():
     for bad in (dict(bridge_px=0.0), dict(bridge_frames=0), dict(bridge_motion_px=-1.0),
                 dict(bridge_gap=0), dict(bridge_rounds=0)):
