@@ -13,11 +13,11 @@ The default tracker (:func:`track_points`) works per frame step t-1 -> t:
    Lucas–Kanade. Every frame is aligned to the same template, so errors do not accumulate
    along the chain (no drift), and the affine warp follows a surface that turns or
    foreshortens (a door swinging open); it starts from the warp of the frame before with
-   that step's change repeated (``affine_velocity``). The alignment is robust: pixels of the window whose
-   residual is an outlier (another surface beside an edge, a finger at its side) are left
-   out of each step and of the NCC (``robust_sigmas``), and so are the pixels of known
-   occluders (the person's mask, when given). Once the warp has stretched past
-   ``reanchor_stretch``, the template is re-taken where the track verifiably is.
+   that step's change repeated (``affine_velocity``). The alignment is robust: pixels of
+   the window whose residual is an outlier (another surface beside an edge, a finger at its
+   side) are left out of each step and of the NCC (``robust_sigmas``), and so are the
+   pixels of known occluders (the person's mask, when given). Once the warp has stretched
+   past ``reanchor_stretch``, the template is re-taken where the track verifiably is.
 3. *Verify*: the normalised cross-correlation (NCC) of the aligned template must reach
    ``ncc_min``, that of its centre ``centre_ncc_min`` (a flat occluder over the point barely
    lowers the whole-window NCC), the warp may not jump, and at least
@@ -760,37 +760,37 @@ class _Tracker:
             start = np.full(len(lost), end) if r == cfg.bridge_rounds - 1 \
                 else np.minimum(last + gap, end)
             tried_end[lost[start == end]] = last[start == end]
-            self._bridge_from(lost, start)
+            self._bridge_from(lost, last, start)
         self.query, self.xy, self.visible = self.query[:n], self.xy[:, :n], self.visible[:, :n]
         self.conf, self.affine = self.conf[:, :n], self.affine[:, :n]
         for name in ("anchor", "anchor_xy", "anchor_G", "flow_xy"):
             setattr(self, name, getattr(self, name)[:n])
         self.templates.keep(n)
 
-    def _bridge_from(self, lost: np.ndarray, start: np.ndarray) -> None:
-        """One round of :meth:`bridge`: seed lost tracks ``lost`` at their predictions on
-        frames ``start``, follow the seeds back and link those that meet; the linked tracks
-        are followed on to the end of the clip."""
+    def _bridge_from(self, lost: np.ndarray, last: np.ndarray, start: np.ndarray) -> None:
+        """One round of :meth:`bridge`: seed lost tracks ``lost`` (last verified on frames
+        ``last``) at their predictions on frames ``start``, follow the seeds back and link
+        those that meet; the linked tracks are followed on to the end of the clip."""
         cfg = self.cfg
         seeds = self.xy[start, lost]
         links: list[tuple[int, int, int]] = []  # (lost track, backward track, last common frame)
         for _ in range(2):
             inside = self._inside(seeds)
-            lost, start, seeds = lost[inside], start[inside], seeds[inside]
+            lost, last, start, seeds = lost[inside], last[inside], start[inside], seeds[inside]
             if len(lost) == 0:
                 break
             self.add(np.concatenate([start[:, None], seeds], 1), min_texture=True)
-            back, lost, start = self.new_ids, lost[self.new_from], start[self.new_from]
+            back = self.new_ids
+            lost, last, start = lost[self.new_from], last[self.new_from], start[self.new_from]
             # Followed back only as far as the meeting needs (a few frames before each lost
             # track was last verified), in groups of tracks that need about as far: a track
             # on the person would otherwise be searched for on every frame.
-            last = np.array([np.flatnonzero(self.visible[:, k])[-1] for k in lost])
             reach = np.maximum(last - 2 * cfg.bridge_frames - 2, 0) // 8 * 8
             for lo in np.unique(reach):
                 sel = back[reach == lo]
                 self._sweep(sel, list(range(int(start[reach == lo].max()), int(lo) - 1, -1)))
-            retry, again, at = [], [], []
-            for k, b, s in zip(lost, back, start):
+            retry, again, at, before = [], [], [], []
+            for k, b, s, lk in zip(lost, back, start, last):
                 common = np.flatnonzero(self.visible[:s + 1, k] & self.visible[:s + 1, b])
                 common = common[-cfg.bridge_frames:]
                 if len(common) < cfg.bridge_frames or np.linalg.norm(
@@ -803,9 +803,11 @@ class _Tracker:
                         and np.linalg.norm(d[-1]) <= cfg.template_radius:
                     retry.append(k)
                     at.append(s)
+                    before.append(lk)
                     again.append(self.xy[s, b] + _inv2(self.affine[common[-1], b][None])[0]
                                  @ d[-1])
             lost, start = np.asarray(retry, np.int64), np.asarray(at, np.int64)
+            last = np.asarray(before, np.int64)
             seeds = np.asarray(again).reshape(-1, 2)
         if not links:
             return
